@@ -18,9 +18,14 @@ Figures (medians unless said otherwise, seconds and metres):
 - straight-line Cartesian paths: time per checked 0.5 mm step;
 - the mismatched twin: the sphere's *true* position error after the open-loop IK and after
   the vision-corrected loop (sphere located in the images, goal corrected, at most 3
-  corrections), with the nominal model and cameras (uncalibrated) and with the model and
-  cameras calibrated from images (``calibrate_model``, as ``bench estimation`` does); and, to
-  separate the loop from the cameras' calibration, with the twin's true cameras;
+  corrections), with the nominal model and cameras (uncalibrated), with the model and
+  cameras calibrated from images (``calibrate_model``, as ``bench estimation`` does), with
+  the cameras registered to the robot by a board on the reference fixture (``trirod
+  calibrate cameras`` on rendered board views; the model calibration then keeps their poses),
+  once with the board exactly on the fixture and once placed within FIXTURE_TOLERANCE; and, to
+  separate the loop from the cameras' calibration, with the twin's true cameras. The twin's
+  servos reach goals to one tick (0.088 deg, 0.06 to 0.1 mm at the sphere) and the loop picks
+  the tick lattice's best corner (``joint_step``);
 - a same-run baseline: the warm forward solve (``solve(..., initial=previous)``).
 """
 
@@ -34,6 +39,7 @@ import sys
 import time
 from typing import Any
 
+import cv2
 import numpy as np
 
 from model import (
@@ -47,6 +53,10 @@ from model import (
 )
 from model.errors import NotConverged
 from model.estimation import calibrate_model, measure_sphere, position_with_feedback
+from model.imaging.board_render import render_board_view, session_poses
+from model.imaging.boards import CharucoBoard, detect_board
+from model.imaging.calibration import DEFAULT_FIXTURE, calibrate_from_detections
+from model.imaging.twin import Optics
 from model.imaging.twin import make_twin, twin_equilibrium, twin_images
 from model.mechanics.ik import (  # the one safety rule the IK applies
     _safety,
@@ -56,6 +66,11 @@ from model.mechanics.ik import (  # the one safety rule the IK applies
 from .common import machine_info, summary
 
 G = 9.81
+SERVO_STEP_RAD = 2.0 * math.pi / 4096
+"""The twin's servos, as an XM430's, reach joint angles in steps of one tick (0.088 deg)."""
+FIXTURE_TOLERANCE = {"position_m": 0.02e-3, "rotation_rad": math.radians(0.02)}
+"""How far the real board may sit from the fixture's nominal pose, per axis: a plate located
+by two dowel pins 60 mm apart in reamed holes (0.01 to 0.02 mm of play each)."""
 CALIB_Q_DEG = ((0, 0, 0), (25, 5, 15), (10, 30, 20), (35, 20, 5), (15, 15, 40))
 CALIB_LOAD_Q_DEG = ((25, 5, 15), (10, 30, 20), (35, 20, 5))
 CALIB_MASS_G = 50.0
@@ -194,21 +209,53 @@ def _paths(cfg, quick: bool) -> dict[str, Any]:
 # --- the twin ---------------------------------------------------------------------------
 
 
-def _calibrate(twin, quick: bool):
+def _calibration_images(twin, quick: bool):
     cq = CALIB_Q_DEG[:3] if quick else CALIB_Q_DEG
     lq = CALIB_LOAD_Q_DEG[:2] if quick else CALIB_LOAD_Q_DEG
     frames = [(twin_images(twin, np.radians(q), rng=1000 + i), np.radians(q)) for i, q in enumerate(cq)]
     fc = np.array([0.0, 0.0, -CALIB_MASS_G * 1e-3 * G])
     pairs = [(twin_images(twin, np.radians(q), rng=2000 + i), twin_images(twin, np.radians(q), fc, rng=3000 + i),
               np.radians(q), fc) for i, q in enumerate(lq)]
-    return calibrate_model(frames, pairs, twin.nominal_cameras, DEFAULT_CONFIG)
+    return frames, pairs
+
+
+def _register_cameras(twin, seed: int, fixture_error: bool):
+    """The twin's cameras calibrated with a printed ChArUco board as ``trirod calibrate
+    cameras`` does: 20 views, the first on the reference fixture, which defines the robot's
+    frame (docs/calibration.md). ``fixture_error``: the real board sits off the fixture's
+    nominal pose by a draw within FIXTURE_TOLERANCE (the calibration assumes the nominal one).
+    Returns the cameras and their pose errors against the truth."""
+    rng = np.random.default_rng([seed, 1717, int(fixture_error)])
+    board = CharucoBoard()
+    fixture = DEFAULT_FIXTURE
+    R0, t0 = fixture.R_world_board, fixture.t_world_board(board)
+    if fixture_error:  # a rigid error of the board about its centre, in the world frame
+        dR, _ = cv2.Rodrigues(rng.uniform(-1, 1, 3) * FIXTURE_TOLERANCE["rotation_rad"])
+        c = np.asarray(fixture.center, float)
+        R0 = dR @ R0
+        t0 = dR @ (t0 - c) + c + rng.uniform(-1, 1, 3) * FIXTURE_TOLERANCE["position_m"]
+    cams = list(twin.cameras)
+    poses = session_poses(cams, board, 20, rng, partial_edges=True, first=(R0, t0))
+    dets = []
+    for cam in cams:
+        optics = Optics(blur_sigma=float(rng.uniform(0.8, 1.3)))
+        dets.append([detect_board(render_board_view(cam, board, R, t, optics=optics, rng=rng), board)
+                     for R, t in poses])
+    got, _ = calibrate_from_detections(dets, board, fixture, names=[c.name for c in cams])
+    errs = []
+    for g, c in zip(got, cams):
+        rv, _ = cv2.Rodrigues(g.R_cam_world @ c.R_cam_world.T)
+        errs.append({"rotation_deg": math.degrees(float(np.linalg.norm(rv))),
+                     "centre_mm": 1e3 * float(np.linalg.norm(g.center_world - c.center_world))})
+    return list(got), errs
 
 
 def _loop_on_twin(twin, model_cfg, cams, target, F, noise_seed: int) -> dict[str, Any]:
     state: dict[str, Any] = {"n": 0}
 
-    def move_to(q):
-        state["q"] = np.array(q)
+    def move_to(q):  # the servos go to the nearest tick of any goal
+        q = np.round(np.asarray(q, float) / SERVO_STEP_RAD) * SERVO_STEP_RAD
+        state["q"] = q
         state["true_eq"] = twin_equilibrium(twin, q, F)
 
     def observe():
@@ -220,7 +267,7 @@ def _loop_on_twin(twin, model_cfg, cams, target, F, noise_seed: int) -> dict[str
             raise NotConverged(est.message)
         return est.position
 
-    r = position_with_feedback(model_cfg, target, move_to, observe, force=F)
+    r = position_with_feedback(model_cfg, target, move_to, observe, force=F, joint_step=SERVO_STEP_RAD)
     true_err = [float(np.linalg.norm(twin_equilibrium(twin, s.q, F).platform_position - target)) for s in r.steps]
     return {"success": r.success, "message": r.message, "corrections": r.corrections,
             "true_error_open_loop_m": true_err[0] if true_err else math.nan,
@@ -233,12 +280,23 @@ def _twin(seed: int, quick: bool) -> dict[str, Any]:
     twin = make_twin(seed)
     rng = np.random.default_rng([seed, 1616])
     t0 = time.perf_counter()
-    cal = _calibrate(twin, quick)
+    frames, pairs = _calibration_images(twin, quick)
+    cal = calibrate_model(frames, pairs, twin.nominal_cameras, DEFAULT_CONFIG)
     _log(f"seed {seed}: calibrated in {time.perf_counter() - t0:.1f} s (offset errors "
          f"{np.round(cal.joint_offsets_deg - np.degrees(twin.config.joint_offsets), 3).tolist()} deg)")
     cases = {"uncalibrated": (DEFAULT_CONFIG, list(twin.nominal_cameras)),
-             "calibrated": (cal.config, list(cal.cameras)),
-             "exact_cameras": (DEFAULT_CONFIG, list(twin.cameras))}
+             "calibrated": (cal.config, list(cal.cameras))}
+    registration = {}
+    for name, fixture_error in (("registered", False), ("registered_fixture_tolerance", True)):
+        t0 = time.perf_counter()
+        reg_cams, errs = _register_cameras(twin, seed, fixture_error)
+        # the model calibration keeps registered poses (what the dashboard and the CLI do by default)
+        reg_cal = calibrate_model(frames, pairs, reg_cams, DEFAULT_CONFIG, refine_cameras=False)
+        cases[name] = (reg_cal.config, reg_cams)
+        registration[name] = {"camera_errors": errs, "time_s": time.perf_counter() - t0}
+        _log(f"seed {seed}: {name}: cameras off by " + ", ".join(
+            f"{e['rotation_deg']:.4f} deg / {e['centre_mm']:.3f} mm" for e in errs))
+    cases["exact_cameras"] = (DEFAULT_CONFIG, list(twin.cameras))
     n_targets = 2 if quick else 5
     runs = {k: [] for k in cases}
     for t in range(n_targets):
@@ -253,7 +311,7 @@ def _twin(seed: int, quick: bool) -> dict[str, Any]:
             _log(f"seed {seed} target {t + 1}/{n_targets} {name}: true error open loop "
                  f"{out['true_error_open_loop_m'] * 1e3:.3f} mm, after {out['corrections']} corrections "
                  f"{out['true_error_final_m'] * 1e3:.3f} mm ({out['message']})")
-    return {"seed": seed, "runs": runs,
+    return {"seed": seed, "runs": runs, "registration": registration,
             "calibration": {"joint_offset_error_deg": (cal.joint_offsets_deg
                                                        - np.degrees(twin.config.joint_offsets)).tolist(),
                             "stiffness_scale": cal.stiffness_scale,
@@ -331,8 +389,19 @@ def run(args: argparse.Namespace) -> dict:
         "solutions": sols,
         "cartesian_paths": paths,
         "twin": {"summary": twin, "seeds": twin_runs,
-                 "note": "true error: the twin's real sphere against the target; 'exact_cameras' uses the twin's "
-                         "true camera poses (separates the loop from the cameras' calibration)"},
+                 "registration_camera_errors": {
+                     name: {"rotation_deg_max": max(e["rotation_deg"] for r in twin_runs
+                                                    for e in r["registration"][name]["camera_errors"]),
+                            "centre_mm_max": max(e["centre_mm"] for r in twin_runs
+                                                 for e in r["registration"][name]["camera_errors"])}
+                     for name in twin_runs[0]["registration"]},
+                 "fixture_tolerance": {"position_m": FIXTURE_TOLERANCE["position_m"],
+                                       "rotation_deg": math.degrees(FIXTURE_TOLERANCE["rotation_rad"])},
+                 "note": "true error: the twin's real sphere against the target; 'registered': cameras from a "
+                         "board calibration whose reference view is on the fixture (model calibrated with those "
+                         "poses kept), 'registered_fixture_tolerance': the board off the fixture's nominal pose "
+                         "within the tolerance; 'exact_cameras' uses the twin's true camera poses (separates the "
+                         "loop from the cameras' calibration)"},
         "time_s": time.perf_counter() - t_start,
         "targets": {"warm_median_s": 5e-4, "cold_median_s": 1e-2, "cold_reached_rate": 1.0,
                     "forward_error_max_m": 1e-6, "twin_corrected_true_error_m": 1e-4, "twin_corrections_max": 3},

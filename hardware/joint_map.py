@@ -106,6 +106,12 @@ class ServoSetup:
         """Joint angles [rad] of three position readings."""
         return np.array([j.to_angle(t) for j, t in zip(self.joints, ticks)])
 
+    def command_lattice(self) -> tuple[float, np.ndarray]:
+        """(step [rad], origin (3,) [rad]): the joint angles a goal reaches exactly are
+        origin + k step (whole ticks); any other goal is rounded to the nearest of them."""
+        origin = np.array([j.to_angle(0.0) for j in self.joints])
+        return RAD_PER_TICK, np.mod(origin, RAD_PER_TICK)
+
     def tick_limits(self, q_min: float, q_max: float) -> list[tuple[int, int]]:
         """(min, max) position limit ticks per joint for the joint box [q_min, q_max]."""
         out = []

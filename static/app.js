@@ -217,9 +217,12 @@ function render(s) {
   $("pill-safe").className = "pill " + (s.model.safe ? "ok" : "bad");
   $("pill-model").textContent = s.robot.calibrated ? "calibrated" : "uncalibrated";
   $("pill-model").className = "pill " + (s.robot.calibrated ? "ok" : "warn");
-  $("model-note").textContent = s.robot.calibrated ? "" :
+  $("model-note").textContent = (s.robot.calibrated ? "" :
     "Model uncalibrated (nominal parameters): absolute joint estimates can be off by about 1.5 deg and untared " +
-    "forces by tenths of a newton; tared forces stay accurate. Calibrate the model in the Calibration card.";
+    "forces by tenths of a newton; tared forces stay accurate. Calibrate the model in the Calibration card. ") +
+    (s.cameras.registered ? "" :
+    "Camera poses not registered to the robot: vision-corrected moves land 0.2 to 0.4 mm off (0.02 mm once the " +
+    "cameras are calibrated with the board on its fixture).");
   $("q-present").textContent = fmt(s.joints.present_rad, DEG, 1) + " °";
   $("q-stale").hidden = !s.joints.stale;
   $("s-pos").textContent = fmt(s.platform.position_m, 1000, 2) + " mm";

@@ -94,8 +94,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     mc.add_argument("-o", "--output", required=True, metavar="ROBOT_OUT.toml", help="calibrated configuration to write")
     mc.add_argument("--cameras-out", metavar="CAMS_OUT.json",
                     help="refined cameras to write (default: beside -o, ROBOT_OUT.cams.json)")
-    mc.add_argument("--no-refine-cameras", action="store_true",
-                    help="fit the joint offsets alone, keep the camera poses (the paper)")
+    refine = mc.add_mutually_exclusive_group()
+    refine.add_argument("--refine-cameras", dest="refine_cameras", action="store_true", default=None,
+                        help="also fit the camera poses on the rods (default when the calibration is not registered "
+                             "to the robot by a board on the reference fixture)")
+    refine.add_argument("--no-refine-cameras", dest="refine_cameras", action="store_false",
+                        help="keep the camera poses, fit the joint offsets and EI alone (the paper; default for a "
+                             "calibration from `trirod calibrate cameras`, whose poses the fixture registered)")
     mc.add_argument("--json", action="store_true", help="print one JSON object (SI units and the figures)")
     mc.set_defaults(func=_calibrate_model)
     from .servo_calibration import add_parser as _add_servo_calibration
@@ -255,9 +260,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     cameras, report = calibrate_from_detections(detections, board, fixture, names=names, reference=reference,
                                                 view_names=stems[0], options=options)
     rep = report.to_dict()
-    save_cameras(list(cameras), out, calibration={
-        "report": report_path.name, "board": rep["board"], "fixture": rep["fixture"],
-        "rms_px": [c.rms_px for c in report.cameras], "warnings": list(report.warnings)})
+    save_cameras(list(cameras), out, calibration=report.file_entry(report_path.name))
     report_path.write_text(json.dumps(rep, indent=1) + "\n", encoding="utf-8")
     elapsed = time.perf_counter() - t0
     if args.json:
@@ -334,7 +337,7 @@ def _sample_images(folder: Path, sample: dict, cams, where: str) -> list[np.ndar
 def _calibrate_model(args: argparse.Namespace) -> int:
     from model import load_config, save_config
     from model.estimation import calibrate_model, uncertainty_to_dict
-    from model.imaging.camera import load_cameras, save_cameras
+    from model.imaging.camera import load_camera_file, registered_to_robot, save_cameras
 
     folder = Path(args.dataset)
     index_path = folder / "index.json"
@@ -347,7 +350,9 @@ def _calibrate_model(args: argparse.Namespace) -> int:
     samples = index.get("samples") if isinstance(index, dict) else None
     if not isinstance(samples, list):
         raise InvalidRequest(f"{index_path}: no list of samples")
-    cams = load_cameras(args.calib or folder / index.get("calibration", "cams.json"))
+    cams, cams_extra = load_camera_file(args.calib or folder / index.get("calibration", "cams.json"))
+    registered = registered_to_robot(cams_extra)
+    refine_cameras = (not registered) if args.refine_cameras is None else bool(args.refine_cameras)
     config = load_config(args.config)
     out = Path(args.output)
     cams_out = Path(args.cameras_out) if args.cameras_out else out.with_suffix(".cams.json")
@@ -383,8 +388,9 @@ def _calibrate_model(args: argparse.Namespace) -> int:
     g = np.asarray(config.gravity, float)
     pairs = [(imgs[u], imgs[k], qs[k], float(samples[k]["mass_g"]) * 1e-3 * g) for u, k in pairs_idx]
     print(f"calibrating on {len(frames)} unloaded and {len(pairs)} loaded samples ...", file=sys.stderr)
-    cal = calibrate_model(frames, pairs, cams, config, refine_cameras=not args.no_refine_cameras)
+    cal = calibrate_model(frames, pairs, cams, config, refine_cameras=refine_cameras)
     summary = {
+        "refined_cameras": refine_cameras, "cameras_registered": registered,
         "joint_offsets_rad": [float(v) for v in cal.config.joint_offsets],
         "joint_offsets_deg": [float(v) for v in cal.joint_offsets_deg],
         "stiffness_scale": float(cal.stiffness_scale),
@@ -399,8 +405,10 @@ def _calibrate_model(args: argparse.Namespace) -> int:
     u_out = out.with_suffix(".uncertainty.json")
     if cal.uncertainty is not None:  # the estimates' model covariance with this model (trirod estimate --uncertainty)
         u_out.write_text(json.dumps(uncertainty_to_dict(cal.uncertainty)) + "\n", encoding="utf-8")
-    save_cameras(list(cal.cameras), cams_out, model_calibration={
-        k: summary[k] for k in ("rms_px", "camera_rotation_deg", "camera_translation_mm", "n_unloaded")})
+    kept = {"calibration": cams_extra["calibration"]} if registered and not refine_cameras else {}
+    save_cameras(list(cal.cameras), cams_out, **kept, model_calibration={
+        k: summary[k] for k in ("rms_px", "refined_cameras", "camera_rotation_deg", "camera_translation_mm",
+                                "n_unloaded")})
     elapsed = time.perf_counter() - t0
     if args.json:
         print(json.dumps({"output": str(out), "cameras_output": str(cams_out),
@@ -413,8 +421,12 @@ def _calibrate_model(args: argparse.Namespace) -> int:
         else:
             print(f"EI scale          {cal.stiffness_scale:.4f}  (unchanged: no loaded sample)")
         print(f"residual RMS      {cal.rms_px:.3f} px over {len(frames)} unloaded samples")
-        for cam, r, t in zip(cal.cameras, cal.camera_rotation_deg, cal.camera_translation_mm):
-            print(f"camera {cam.name:10s} moved by {np.linalg.norm(r):.3f} deg, {np.linalg.norm(t):.3f} mm")
+        if refine_cameras:
+            for cam, r, t in zip(cal.cameras, cal.camera_rotation_deg, cal.camera_translation_mm):
+                print(f"camera {cam.name:10s} moved by {np.linalg.norm(r):.3f} deg, {np.linalg.norm(t):.3f} mm")
+        else:
+            why = "registered to the robot by the board on its fixture" if registered else "--no-refine-cameras"
+            print(f"camera poses kept ({why})")
         also = f", {u_out}" if cal.uncertainty is not None else ""
         print(f"wrote {out}, {cams_out}{also} ({elapsed:.1f} s)")
     return 0

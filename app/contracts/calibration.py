@@ -300,7 +300,11 @@ class ModelCalibrationCreate(Strict):
     hang: Literal["auto", "ask"] = Field(
         "auto", description="auto: the simulated robot hangs the mass itself (a real robot always asks); ask: wait "
                             "for POST /api/calibration/model/mass at each loaded pose")
-    refine_cameras: StrictBool = True
+    refine_cameras: StrictBool | None = Field(
+        None, description="also fit the camera poses on the rods. null (default): only when the cameras in use are not "
+                          "registered to the robot's frame by a board on the reference fixture (registered poses are "
+                          "kept: refined on the rods they absorb the model's mismatch, and the sphere is then measured "
+                          "0.2 to 0.3 mm off instead of 0.02 mm)")
 
 
 class MassHung(Strict):
@@ -378,6 +382,8 @@ class ModelCalibrationResult(Public):
     """Mean RMS [px] of the joints estimates at every pose, model in use."""
     rms_px_after: float | None
     fit_time_s: float
+    refined_cameras: bool
+    """Whether the camera poses were fitted too (else the registered ones are kept)."""
     cameras: list[CameraCalibration]
 
 

@@ -118,9 +118,14 @@ class CalibrationUpdate(Strict):
     """``PUT /api/calibration``: as many cameras as the setup has, each of its live size."""
 
     cameras: list[CameraCalibration] = Field(..., min_length=1, max_length=8)
+    calibration: dict[str, Any] | None = Field(
+        None, description="how the cameras were calibrated, as `trirod calibrate cameras` writes it (board, fixture, "
+                          "rms_px, ...): with a `fixture` the poses count as registered to the robot's frame by a "
+                          "board on the reference fixture, and a model calibration keeps them")
 
     def as_file(self) -> dict[str, Any]:
-        return {"cameras": [{**c.model_dump(), "K": [list(row) for row in c.K]} for c in self.cameras]}
+        cams = {"cameras": [{**c.model_dump(), "K": [list(row) for row in c.K]} for c in self.cameras]}
+        return cams if self.calibration is None else {**cams, "calibration": self.calibration}
 
 
 class CalibrationPublic(Public):
@@ -128,6 +133,9 @@ class CalibrationPublic(Public):
 
     cameras: list[CameraCalibration]
     source: str
+    registered: bool
+    """The poses come from a board on the reference fixture (the robot frame's own, kept by a
+    model calibration); false: nominal poses, or poses refined on the rods."""
 
 
 class CameraPublic(Public):

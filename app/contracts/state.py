@@ -104,6 +104,10 @@ class CamerasState(Public):
     count: int
     unavailable: str | None
     calibration_source: str
+    registered: bool
+    """The camera poses come from a board on the reference fixture (registered to the robot's
+    frame); false: nominal poses or poses refined on the rods (the sphere measured to 0.2 to
+    0.4 mm instead of 0.02 mm, docs/ik.md)."""
     preview_seq: int
     preview_age_s: float | None
 

@@ -39,6 +39,13 @@ def check_against_cameras(cameras: list[dict], count: int, size: tuple[int, int]
                               f"frames are {w} x {h} px")
 
 
+def _file_dict(cams: list, data: dict) -> dict:
+    """The saved calibration file: the validated cameras and ``data``'s ``calibration`` entry
+    (how they were calibrated, e.g. the board's fixture: :func:`registered_to_robot`)."""
+    extra = {"calibration": data["calibration"]} if isinstance(data.get("calibration"), dict) else {}
+    return cameras_to_dict(cams, **extra)
+
+
 class CalibrationService:
     """Swaps the camera calibration (and, after a model calibration, the robot configuration)."""
 
@@ -63,13 +70,14 @@ class CalibrationService:
         with self._lock:
             self.saved_path.parent.mkdir(parents=True, exist_ok=True)
             tmp = self.saved_path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(cameras_to_dict(cams), indent=2) + "\n", encoding="utf-8")
+            tmp.write_text(json.dumps(_file_dict(cams, data), indent=2) + "\n", encoding="utf-8")
             tmp.replace(self.saved_path)
             setup = self.hub.setup
             # a model calibration's uncertainty was of the cameras it refined: no longer in use
             self.uncertainty_path.unlink(missing_ok=True)
             part = replace(setup, cameras=tuple(cams), calibration_source=str(self.saved_path),
-                           version=setup.version + 1, model_uncertainty=None)
+                           version=setup.version + 1, model_uncertainty=None,
+                           calibration_entry=_file_dict(cams, data).get("calibration"))
             self.hub.publish(part)
         log.info("camera calibration replaced (%s)", self.saved_path)
         self.previews.refresh()
@@ -95,7 +103,7 @@ class CalibrationService:
             tmp_config = config_path.with_suffix(".toml.tmp")
             tmp_cams = self.saved_path.with_suffix(".json.tmp")
             save_config(config, tmp_config)
-            tmp_cams.write_text(json.dumps(cameras_to_dict(cams), indent=2) + "\n", encoding="utf-8")
+            tmp_cams.write_text(json.dumps(_file_dict(cams, data), indent=2) + "\n", encoding="utf-8")
             u_path = uncertainty_path(config_path)
             if uncertainty is not None:
                 tmp_u = u_path.with_suffix(".json.tmp")
@@ -110,7 +118,8 @@ class CalibrationService:
             setup = self.hub.setup
             part = replace(setup, config=config, config_source=str(config_path), calibrated=config.calibrated,
                            cameras=tuple(cams), calibration_source=str(self.saved_path), version=setup.version + 1,
-                           model_uncertainty=uncertainty)
+                           model_uncertainty=uncertainty,
+                           calibration_entry=_file_dict(cams, data).get("calibration"))
             self.hub.publish(part)
         log.info("robot configuration and cameras replaced by a model calibration (%s, %s)", config_path,
                  self.saved_path)

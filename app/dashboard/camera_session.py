@@ -272,7 +272,9 @@ class CameraCalibrationService:
             cameras, report = s.result
             s.busy = "saving"
         try:
-            self.calibration.set_cameras(cameras_to_dict(list(cameras)))  # Refused: nothing changed
+            # Refused: nothing changed. The entry names the fixture: the poses are the robot frame's own
+            self.calibration.set_cameras(cameras_to_dict(list(cameras),
+                                                         calibration=_finite(report.file_entry(self.report_path.name))))
         finally:
             with self._lock:
                 s.busy = ""

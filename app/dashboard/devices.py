@@ -49,6 +49,9 @@ class HardwareRobot:
     def send_goal(self, q: np.ndarray) -> None:
         self.robot.set_goal(np.asarray(q, dtype=float))
 
+    def command_lattice(self) -> tuple[float, np.ndarray] | None:
+        return self.robot.servos.setup.command_lattice()
+
     def set_external_load(self, force: np.ndarray) -> None:
         """The force on the simulated robot's sphere [N] (a hanging mass, a push)."""
         if not self.simulated:

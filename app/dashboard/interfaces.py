@@ -65,6 +65,10 @@ class RobotDriver(Protocol):
     def close(self) -> None:
         """Release the hardware (torque off)."""
 
+    def command_lattice(self) -> tuple[float, np.ndarray] | None:
+        """(step [rad], origin (3,) [rad]) of the joint angles a goal reaches exactly (servo
+        ticks); None: any angle (the vision-corrected positioning then leaves the rounding to it)."""
+
 
 @dataclass(frozen=True, eq=False)
 class Capture:

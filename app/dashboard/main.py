@@ -71,7 +71,8 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             log.warning("%d run(s) of a previous server were cut short; marked failed", store.interrupted_at_open)
         built = setup if setup is not None else await asyncio.to_thread(build_setup, settings)
         hub = Hub(SetupPart(built.config, built.config_source, built.config.calibrated, tuple(built.calibration),
-                            built.calibration_source, model_uncertainty=built.model_uncertainty),
+                            built.calibration_source, model_uncertainty=built.model_uncertainty,
+                            calibration_entry=built.calibration_entry),
                   camera_count=0 if isinstance(built.cameras, Unavailable) else built.cameras.count,
                   cameras_unavailable=None)
         motion = MotionService(hub, built.robot, rate_hz=settings.control_rate_hz,

@@ -107,6 +107,10 @@ class _Run:
     message: str = ""
     thread: threading.Thread | None = None
     load_before: np.ndarray | None = None
+    refine_cameras: bool = True
+    """The spec's choice, or (null) whether the cameras in use are not registered."""
+    calibration_entry: dict | None = None
+    """The camera file's entry at the start: kept with the cameras when they are not refined."""
 
 
 class ModelCalibrationService:
@@ -177,7 +181,9 @@ class ModelCalibrationService:
             self._threads = [t for t in self._threads if t.is_alive()]
             n_load = sum(1 for p in spec.poses if p.load)
             run = _Run(uuid.uuid4().hex[:12], spec, time.time(), simulated, ask, setup.version, setup.config,
-                       tuple(setup.cameras), steps=len(targets) + 2 * n_load + 2)
+                       tuple(setup.cameras), steps=len(targets) + 2 * n_load + 2,
+                       refine_cameras=(not setup.cameras_registered) if spec.refine_cameras is None
+                       else spec.refine_cameras, calibration_entry=setup.calibration_entry)
             run.message = "starting"
             self._run = run
             t = threading.Thread(target=self._work, args=(run,), name="trirod-modelcal", daemon=True)
@@ -222,7 +228,9 @@ class ModelCalibrationService:
                 raise Refused("the calibration in use changed since this run started; run the model calibration "
                               "again")
             cal = run.calibration
-        data = cameras_to_dict(list(cal.cameras))
+        # cameras kept as registered keep their calibration entry (the fixture that placed them)
+        keep = not run.refine_cameras and run.calibration_entry is not None
+        data = cameras_to_dict(list(cal.cameras), **({"calibration": run.calibration_entry} if keep else {}))
         check_against_cameras(data["cameras"], self.previews.count, self.previews.frame_size)
         old = self.hub.setup.config
         self._wait(self.motion.set_config(cal.config))
@@ -422,7 +430,7 @@ class ModelCalibrationService:
         frames = [(list(s.images), s.q) for s in unloaded.values()]
         pairs = [(list(unloaded[s.pose].images), list(s.images), unloaded[s.pose].q, self._force(run, s.mass_g))
                  for s in run.samples if s.loaded]
-        return self._calibrate(frames, pairs, list(run.cameras), run.config, refine_cameras=run.spec.refine_cameras)
+        return self._calibrate(frames, pairs, list(run.cameras), run.config, refine_cameras=run.refine_cameras)
 
     def _evaluate(self, run: _Run, cal) -> dict:
         if self._estimate_joints is None:
@@ -467,7 +475,7 @@ class ModelCalibrationService:
             "held_out_error_max_deg_before": max(abs(x) for x in held[0]["error_before_deg"]) if held else None,
             "held_out_error_max_deg_after": max(abs(x) for x in held[0]["error_after_deg"]) if held else None,
             "rms_px_before": mean("rms_px_before"), "rms_px_after": mean("rms_px_after"),
-            "fit_time_s": float(cal.time_s),
+            "fit_time_s": float(cal.time_s), "refined_cameras": run.refine_cameras,
             "cameras": [CameraCalibration.model_validate(camera_to_dict(c), strict=False) for c in cal.cameras],
         }
 

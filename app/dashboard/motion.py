@@ -150,6 +150,11 @@ class MotionService:
         self._part: MotionPart | None = None
         self._part = self._make_part(reading)
 
+    def command_lattice(self) -> tuple[float, np.ndarray] | None:
+        """The joint angles the robot's goals reach exactly (:meth:`RobotDriver.command_lattice`)."""
+        get = getattr(self.robot, "command_lattice", None)  # a driver without servo ticks has none
+        return None if get is None else get()
+
     def initial_part(self) -> MotionPart:
         """The part before the control thread runs (the hub starts with it)."""
         return self._part

@@ -17,7 +17,7 @@ import numpy as np
 from app.contracts.estimates import Estimate
 from app.contracts.runs import RunProgress
 from model import RobotConfig, Safety
-from model.imaging.camera import Camera
+from model.imaging.camera import Camera, registered_to_robot
 
 GOAL_TOLERANCE = math.radians(0.2)
 """Joints within this of the goal count as there (servo resolution is 0.088 deg)."""
@@ -41,6 +41,15 @@ class SetupPart:
     """What the model calibration in use left of the model's parameter errors
     (:class:`model.estimation.ModelUncertainty`), the estimates' model covariance; None: the
     design spread (an uncalibrated model, or cameras calibrated again since)."""
+    calibration_entry: dict | None = None
+    """The camera calibration file's ``calibration`` entry: how the cameras were calibrated
+    (None: nominal cameras, or poses a model calibration refined on the rods)."""
+
+    @property
+    def cameras_registered(self) -> bool:
+        """The camera poses come from a board on the reference fixture: the robot frame's own
+        (:func:`model.imaging.camera.registered_to_robot`); a model calibration keeps them."""
+        return registered_to_robot({"calibration": self.calibration_entry})
 
 
 @dataclass(frozen=True, eq=False)

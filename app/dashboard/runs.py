@@ -367,9 +367,12 @@ class RunService:
             return np.asarray(est.position, dtype=float)
 
         start = solve(config, np.asarray(self.hub.motion.q_present), force)
+        lattice = self.motion.command_lattice()  # goals to whole servo ticks, the best corner
         res = position_with_feedback(config, np.asarray(req.target_m), move_to, observe, force=force,
                                      tolerance=req.tolerance_m, max_corrections=req.max_corrections,
-                                     initial=start if start.converged else None)
+                                     initial=start if start.converged else None,
+                                     joint_step=None if lattice is None else lattice[0],
+                                     joint_origin=None if lattice is None else lattice[1])
         outcome = PositionOutcome(
             success=res.success, message=res.message, target_m=vec(res.target),
             measured_m=vec(res.measured) if np.all(np.isfinite(res.measured)) else None,

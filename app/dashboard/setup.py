@@ -17,7 +17,7 @@ import numpy as np
 
 from model import RobotConfig, load_config
 from model.errors import ConfigError, TriRodError
-from model.imaging.camera import Camera, default_cameras, load_cameras
+from model.imaging.camera import Camera, default_cameras, load_camera_file
 
 from .board_holder import SimulatedBoardHolder
 from .devices import HardwareRobot, PreviewSource, RigCameras
@@ -43,22 +43,32 @@ class Setup:
     real robot, where a person holds it."""
     model_uncertainty: Any = None
     """What the saved model calibration left of the model's errors (:func:`load_model_uncertainty`)."""
+    calibration_entry: dict | None = None
+    """The calibration file's ``calibration`` entry (how the cameras were calibrated; with a
+    fixture their poses are registered to the robot's frame: :func:`registered_to_robot`)."""
 
 
-def load_calibration(settings: Settings, fallback: list[Camera] | None) -> tuple[list[Camera], str]:
-    """Calibration file flag, else the one saved by ``PUT /api/calibration``, else ``fallback``."""
+def load_calibration(settings: Settings, fallback: list[Camera] | None) -> tuple[list[Camera], str, dict | None]:
+    """Calibration file flag, else the one saved by ``PUT /api/calibration``, else ``fallback``:
+    the cameras, where they come from, and the file's ``calibration`` entry (None: none)."""
     if settings.calibration_file is not None:
-        return load_cameras(settings.calibration_file), str(settings.calibration_file)
+        cams, extra = load_camera_file(settings.calibration_file)
+        return cams, str(settings.calibration_file), _entry(extra)
     saved = settings.saved_calibration_path
     if saved.is_file():
         try:
-            return load_cameras(saved), str(saved)
+            cams, extra = load_camera_file(saved)
         except ConfigError as exc:
             raise ConfigError(f"the calibration saved in the data directory is unusable ({exc}); "
                               "move it away or pass --calibration FILE") from None
+        return cams, str(saved), _entry(extra)
     if fallback is None:
         raise ConfigError("--camera needs --calibration FILE (the cameras' calibration JSON, design.md section 5)")
-    return fallback, "nominal cameras of the simulated setup (model.imaging.camera.default_cameras)"
+    return fallback, "nominal cameras of the simulated setup (model.imaging.camera.default_cameras)", None
+
+
+def _entry(extra: dict) -> dict | None:
+    return extra["calibration"] if isinstance(extra.get("calibration"), dict) else None
 
 
 def check_store(settings: Settings) -> None:
@@ -118,7 +128,7 @@ def _simulated(settings: Settings, config: RobotConfig) -> Setup:
     world.set_load(settings.sim_force)
     preview = PreviewSource(settings.twin_seed, config, lambda: (world.true_q(), np.array(world.force)),
                             process=settings.preview_process)
-    calibration, source = load_calibration(settings, default_cameras())
+    calibration, source, entry = load_calibration(settings, default_cameras())
     return Setup(
         config=config,
         config_source=_config_source(settings),
@@ -126,6 +136,7 @@ def _simulated(settings: Settings, config: RobotConfig) -> Setup:
         cameras=RigCameras(robot, preview=preview),
         calibration=calibration,
         calibration_source=source,
+        calibration_entry=entry,
         estimators_unavailable=estimators_unavailable(),
         description=f"simulated robot and the twin's cameras (seed {settings.twin_seed})",
         board_holder=SimulatedBoardHolder(world, seed=settings.twin_seed),
@@ -135,7 +146,7 @@ def _simulated(settings: Settings, config: RobotConfig) -> Setup:
 def _real(settings: Settings, config: RobotConfig) -> Setup:
     from hardware import OpenCVCamera, open_robot
 
-    calibration, source = load_calibration(settings, None if settings.camera_devices else default_cameras())
+    calibration, source, entry = load_calibration(settings, None if settings.camera_devices else default_cameras())
     cams = []
     for i, dev in enumerate(settings.camera_devices):
         name = calibration[i].name if i < len(calibration) else f"camera{i}"
@@ -153,6 +164,7 @@ def _real(settings: Settings, config: RobotConfig) -> Setup:
         cameras=cameras,
         calibration=calibration,
         calibration_source=source,
+        calibration_entry=entry,
         estimators_unavailable=estimators_unavailable(),
         description=f"real robot on {settings.serial_port}, {len(cams)} cameras",
     )

@@ -75,7 +75,8 @@ def public_state(snap) -> StatePublic:
         active_run=runs.active,
         cameras=CamerasState(
             count=snap.camera_count, unavailable=snap.cameras_unavailable,
-            calibration_source=setup.calibration_source, preview_seq=0 if frames is None else frames.seq,
+            calibration_source=setup.calibration_source, registered=setup.cameras_registered,
+            preview_seq=0 if frames is None else frames.seq,
             preview_age_s=None if frames is None else round(max(0.0, time.time() - frames.time), 4),
         ),
         estimators_unavailable=runs.estimators_unavailable,

@@ -107,11 +107,19 @@ def position_with_feedback(
     max_correction: float = DEFAULT_MAX_CORRECTION,
     initial: IKResult | Equilibrium | None = None,
     ik_options: IKOptions | None = None,
+    joint_step: float | None = None,
+    joint_origin: object = None,
 ) -> PositioningResult:
     """Put the real sphere at ``target`` [m]: an open-loop move by the model's inverse kinematics
     (under ``force`` [N], ``moment`` [N m]), then up to ``max_corrections`` moves with the goal
     corrected by the measured error. Every goal goes through :func:`solve_ik`: one that leaves the
-    workspace or the safe region stops the loop (the robot stays at the last safe move)."""
+    workspace or the safe region stops the loop (the robot stays at the last safe move).
+
+    ``joint_step`` [rad]: the servos' command resolution (an XM430: 2 pi / 4096, 0.088 deg, which
+    moves the sphere 0.06 to 0.1 mm), with ``joint_origin`` (3,) [rad] an angle each joint
+    reaches exactly (default 0). Each move is then to the corner of the joint lattice cell
+    around the IK solution that the model puts nearest the goal (:func:`nearest_lattice_joints`),
+    not to the servos' own rounding of each joint."""
     t0 = time.perf_counter()
     p = _vec3("target", target, default_zero=False)
     F = _vec3("force", force)
@@ -124,6 +132,10 @@ def position_with_feedback(
         raise InvalidRequest(f"gain: must be in (0, 1.5], got {gain!r}")
     if not (isinstance(max_correction, (int, float)) and max_correction > 0):
         raise InvalidRequest(f"max_correction: must be a positive number of metres, got {max_correction!r}")
+    if joint_step is not None and not (isinstance(joint_step, (int, float)) and 0 < joint_step < 0.1
+                                       and math.isfinite(joint_step)):
+        raise InvalidRequest(f"joint_step: must be a positive number of radians below 0.1, got {joint_step!r}")
+    origin = _vec3("joint_origin", joint_origin)
     steps: list[PositioningStep] = []
     goal = p.copy()
     prev = initial
@@ -143,12 +155,14 @@ def position_with_feedback(
             what = "the target" if k == 0 else f"the corrected goal {np.round(goal * 1e3, 3).tolist()} mm"
             return result(False, f"{what} cannot be reached: {r.message}")
         ik, prev = r, r
-        move_to(np.array(r.q))
+        q = np.array(r.q) if joint_step is None else nearest_lattice_joints(
+            config, r, goal, joint_step, origin, force=F, moment=M)
+        move_to(q)
         m = np.asarray(observe(), dtype=float)
         if m.shape != (3,) or not np.all(np.isfinite(m)):
             raise InvalidRequest(f"observe: expected a finite position (3,) [m], got {m!r}")
         err = float(np.linalg.norm(p - m))
-        steps.append(PositioningStep(goal=goal.copy(), q=np.array(r.q), measured=m, error=err))
+        steps.append(PositioningStep(goal=goal.copy(), q=q, measured=m, error=err))
         if err <= tolerance:
             n = len(steps) - 1
             return result(True, f"within {tolerance * 1e3:.3f} mm after {n} correction{'s' if n != 1 else ''}")
@@ -160,6 +174,32 @@ def position_with_feedback(
                                  f"{max_correction * 1e3:.3f} mm: the measurement or the model is off")
         goal = nxt
     return result(False, f"still {steps[-1].error * 1e3:.4f} mm off after {max_corrections} corrections")
+
+
+def nearest_lattice_joints(config: RobotConfig, ik: IKResult, goal: np.ndarray, step: float, origin: np.ndarray,
+                           *, force: np.ndarray, moment: np.ndarray) -> np.ndarray:
+    """Of the 8 joint vectors ``origin + k step`` around the IK solution (each joint rounded down
+    or up), the one whose model equilibrium puts the platform centre nearest ``goal`` [m]; only
+    converged ones inside the joint box count (the IK's own joints rounded to the nearest
+    step if none does). Hand-written: a 3-D integer search of 8 forward solves, 2 ms."""
+    from ..mechanics.solver import solve
+
+    q = np.asarray(ik.q, dtype=float)
+    k = (q - origin) / step
+    lo, hi = np.floor(k), np.ceil(k)
+    best, best_d = origin + np.round(k) * step, math.inf
+    for corner in range(8):
+        pick = np.array([(corner >> j) & 1 for j in range(3)], dtype=bool)
+        qc = origin + np.where(pick, hi, lo) * step
+        if np.any(qc < config.joint_min - 1e-12) or np.any(qc > config.joint_max + 1e-12):
+            continue
+        eq = solve(config, qc, force, moment, initial=ik.equilibrium)
+        if not eq.converged:
+            continue
+        d = float(np.linalg.norm(np.asarray(eq.platform_position) - goal))
+        if d < best_d:
+            best, best_d = qc, d
+    return best
 
 
 def measure_sphere(

@@ -318,8 +318,23 @@ def cameras_to_dict(cameras: list[Camera], **extra: Any) -> dict[str, Any]:
     return {"cameras": [camera_to_dict(c) for c in cameras], **extra}
 
 
-def load_cameras(path: str | Path) -> list[Camera]:
-    """Read and validate a calibration JSON file (design.md section 5)."""
+def registered_to_robot(data: Any) -> bool:
+    """Whether a calibration mapping's cameras were placed in the robot's frame by a board on
+    the reference fixture: its ``calibration`` entry names the fixture (``trirod calibrate
+    cameras`` and the page's camera calibration write it; docs/calibration.md).
+
+    Such poses are the robot frame's own, to the board calibration's accuracy (0.01 deg,
+    0.03 mm on the twin). A model calibration keeps them: refined on the rods they absorb the
+    model's mismatch and move the sphere's measured position by 0.2 to 0.3 mm (docs/ik.md)."""
+    if not isinstance(data, dict):
+        return False
+    cal = data.get("calibration")
+    return isinstance(cal, dict) and cal.get("fixture") is not None
+
+
+def load_camera_file(path: str | Path) -> tuple[list[Camera], dict[str, Any]]:
+    """Read and validate a calibration JSON file (design.md section 5): the cameras and the
+    file's other top-level entries (e.g. ``calibration``: how the cameras were calibrated)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -332,9 +347,15 @@ def load_cameras(path: str | Path) -> list[Camera]:
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{path}: not valid JSON: {exc}") from None
     try:
-        return cameras_from_dict(data)
+        cams = cameras_from_dict(data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+    return cams, {k: v for k, v in data.items() if k != "cameras"}
+
+
+def load_cameras(path: str | Path) -> list[Camera]:
+    """Read and validate a calibration JSON file (design.md section 5)."""
+    return load_camera_file(path)[0]
 
 
 def save_cameras(cameras: list[Camera], path: str | Path, **extra: Any) -> None:

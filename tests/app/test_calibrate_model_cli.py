@@ -58,6 +58,7 @@ def test_calibrate_model_from_a_dataset(calibrated, capsys):
     rc, res = _run_json(capsys, ["calibrate", "model", "--dataset", str(ds), "-o", str(out), "--json"])
     assert rc == 0
     assert res["n_unloaded"] == 3 and res["n_loaded"] == 3 and res["stiffness_calibrated"]
+    assert res["refined_cameras"] is True and res["cameras_registered"] is False  # nominal poses: fitted too
     cfg = load_config(out)
     cams = load_cameras(root / "robot.cams.json")
     assert res["cameras_output"] == str(root / "robot.cams.json") and [c.size for c in cams] == [(round(2560 * float(SCALE)), round(1920 * float(SCALE)))] * 2
@@ -105,6 +106,31 @@ def test_calibrate_model_from_a_dataset(calibrated, capsys):
     text = capsys.readouterr().out
     assert "joint offsets" in text and "EI scale" in text and "residual RMS" in text
     assert (root / "r2.toml").is_file() and (root / "c2.json").is_file()
+
+
+def test_registered_camera_poses_are_kept_unless_asked(calibrated, tmp_path, capsys):
+    """A calibration file from `trirod calibrate cameras` (its entry names the board's fixture):
+    the poses are the robot frame's own, kept by default and written out with the entry."""
+    _, ds, _ = calibrated
+    data = json.loads((ds / "cams.json").read_text())
+    data["calibration"] = {"board": {"type": "charuco"},
+                           "fixture": {"center_m": [0.0, 0.0, 0.08], "rotation_vector": [0.0, 0.0, 0.0]}}
+    reg = tmp_path / "registered.json"
+    reg.write_text(json.dumps(data))
+    rc, res = _run_json(capsys, ["calibrate", "model", "--dataset", str(ds), "--calib", str(reg),
+                                 "-o", str(tmp_path / "r.toml"), "--json"])
+    assert rc == 0 and res["refined_cameras"] is False and res["cameras_registered"] is True
+    assert res["camera_rotation_deg"] == [[0.0] * 3] * 2 and res["camera_translation_mm"] == [[0.0] * 3] * 2
+    out = json.loads((tmp_path / "r.cams.json").read_text())
+    assert out["calibration"] == data["calibration"]
+    assert [c["rvec"] for c in out["cameras"]] == [c["rvec"] for c in data["cameras"]]
+    capsys.readouterr()
+    assert main(["calibrate", "model", "--dataset", str(ds), "--calib", str(reg), "-o", str(tmp_path / "r3.toml")]) == 0
+    assert "camera poses kept (registered to the robot by the board on its fixture)" in capsys.readouterr().out
+    rc, res = _run_json(capsys, ["calibrate", "model", "--dataset", str(ds), "--calib", str(reg),
+                                 "-o", str(tmp_path / "r2.toml"), "--refine-cameras", "--json"])
+    assert rc == 0 and res["refined_cameras"] is True
+    assert "calibration" not in json.loads((tmp_path / "r2.cams.json").read_text())  # no longer the fixture's
 
 
 def test_calibrate_model_errors_are_one_line(calibrated, tmp_path, capsys):

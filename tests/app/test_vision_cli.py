@@ -56,6 +56,12 @@ def test_calibrate_cameras_reports_rms_per_camera(dataset, tmp_path, capsys):
         assert abs(cam.fx / t["K"][0][0] - 1) < 3e-3  # quarter resolution: looser than the model test
     data = json.loads(out.read_text())
     assert len(data["calibration"]["rms_px"]) == 2
+    # the entry names the reference fixture: the poses are registered to the robot's frame
+    from model.imaging.camera import load_camera_file, registered_to_robot
+
+    assert data["calibration"]["report"] == "cams.report.json" and registered_to_robot(data)
+    assert registered_to_robot(load_camera_file(out)[1])
+    assert not registered_to_robot(json.loads((dataset / "cams.json").read_text()))  # the nominal cameras
 
 
 def test_dataset_show_draws_the_model_over_the_images(dataset, tmp_path, capsys):

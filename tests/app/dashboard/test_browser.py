@@ -149,8 +149,9 @@ def test_the_page_and_the_scene_on_a_tablet(context, live, viewport):
     # the 3-D view's own panel holds view options only: no joint sliders, no buttons that act
     frame = page.frame_locator("#viser")
     assert frame.locator("[role=slider]").count() == 0
-    assert page.locator("#pill-model").inner_text() == "uncalibrated" and "uncalibrated" in page.locator(
-        "#model-note").inner_text().lower()
+    note = page.locator("#model-note").inner_text().lower()
+    assert page.locator("#pill-model").inner_text() == "uncalibrated" and "uncalibrated" in note
+    assert "camera poses not registered" in note  # the nominal cameras: what vision-corrected moves cost
     page.wait_for_timeout(1000)
     page.screenshot(path=str(ARTIFACTS / f"{viewport}.png"))
     page.close()

@@ -58,6 +58,7 @@ def pose_error(got, true):
 def test_a_camera_session_calibrates_the_twins_true_cameras_and_saves_on_confirmation(camera_client, twin):
     c = camera_client
     before = c.get("/api/calibration").json()
+    assert before["registered"] is False  # the simulated setup starts with the nominal cameras
     r = c.post("/api/calibration/camera", json={})
     assert r.status_code == 201, r.text
     s = r.json()
@@ -115,6 +116,9 @@ def test_a_camera_session_calibrates_the_twins_true_cameras_and_saves_on_confirm
     report_file = source.with_name("calibration.report.json")
     assert json.loads(report_file.read_text())["rms_px"] == pytest.approx(rep["rms_px"])
     assert c.get("/api/state").json()["cameras"]["calibration_source"] == now["source"]
+    # the board on its fixture placed them in the robot's frame: the file says so, and so does the state
+    assert json.loads(source.read_text())["calibration"]["fixture"] == rep["fixture"]
+    assert now["registered"] is True and c.get("/api/state").json()["cameras"]["registered"] is True
     assert c.get("/api/calibration/camera").status_code == 404  # the session is closed
 
 
@@ -244,6 +248,7 @@ def test_the_model_calibration_reduces_the_joints_error_and_is_used_once_applied
     assert [(s["pose"], s["loaded"]) for s in run["samples"]] == [(0, False), (1, False), (1, True), (2, False),
                                                                  (2, True), (-1, False)]
     res = run["result"]
+    assert res["refined_cameras"] is True  # the nominal cameras are not registered: their poses are fitted too
     true_offsets = np.degrees(twin.config.joint_offsets)
     assert np.max(np.abs(np.asarray(res["joint_offsets_deg"]) - true_offsets)) < 0.35
     assert res["stiffness_calibrated"] and 0.95 < res["stiffness_scale"] < 1.05
@@ -291,3 +296,56 @@ def test_the_model_calibration_reduces_the_joints_error_and_is_used_once_applied
     eq_nominal = solve(DEFAULT_CONFIG, np.radians(s["joints"]["present_deg"]))
     assert np.linalg.norm(eq_nominal.platform_position - eq.platform_position) > 1e-4
     assert c.get("/api/calibration/model").status_code == 404
+
+
+# --- registered cameras: kept by the model calibration, used to position the sphere -------------
+
+
+@pytest.fixture(scope="module")
+def registered_client(tmp_path_factory):
+    yield from client_for(make_settings(tmp_path_factory.mktemp("registered"), sim_force=(0.0, 0.0, 0.0)))
+
+
+def test_registered_cameras_are_kept_by_the_model_calibration_and_put_the_sphere_within_0_1_mm(
+        registered_client, twin):
+    """Cameras registered by the board on its fixture (here the twin's true ones, as a perfect
+    board calibration would give, with the entry `trirod calibrate cameras` writes): the model
+    calibration keeps their poses by default, and a vision-corrected move through the API
+    puts the simulated robot's real sphere within the paper's 0.1 mm, to whole servo ticks."""
+    from model.imaging.calibration import DEFAULT_FIXTURE
+    from model.imaging.camera import camera_to_dict
+    from model.imaging.twin import twin_equilibrium
+
+    c = registered_client
+    cams = [camera_to_dict(cam) for cam in twin.cameras]
+    entry = {"board": {"type": "charuco"}, "fixture": {"center_m": list(DEFAULT_FIXTURE.center),
+                                                       "rotation_vector": list(DEFAULT_FIXTURE.rotation_vector)}}
+    r = c.put("/api/calibration", json={"cameras": cams, "calibration": entry})
+    assert r.status_code == 200, r.text
+    assert r.json()["registered"] is True and c.get("/api/state").json()["cameras"]["registered"] is True
+
+    r = c.post("/api/calibration/model", json={"poses": [{"q_rad": [0, 0, 0]}, {"q_rad": [0.4, 0.1, 0.25]},
+                                                         {"q_rad": [0.2, 0.5, 0.35]}], "held_out_rad": None})
+    assert r.status_code == 201, r.text
+    run = _wait_model(c, lambda j: j["status"] not in ("running", "waiting"), 240, "the fit")
+    assert run["status"] == "fitted", run["error"]
+    res = run["result"]
+    assert res["refined_cameras"] is False
+    assert [x["tvec"] for x in res["cameras"]] == [x["tvec"] for x in cams]
+    assert c.post("/api/calibration/model/apply").status_code == 200
+    now = c.get("/api/calibration").json()
+    assert now["registered"] is True and [x["rvec"] for x in now["cameras"]] == [x["rvec"] for x in cams]
+    assert json.loads(Path(now["source"]).read_text())["calibration"]["fixture"] == entry["fixture"]
+
+    target = np.asarray(solve(DEFAULT_CONFIG, np.radians([30.0, 45.0, 20.0])).platform_position)
+    r = c.post("/api/platform/corrected", json={"target_m": target.tolist(), "tolerance_m": 5e-5,
+                                                "max_corrections": 3})
+    assert r.status_code == 201, r.text
+    run = wait_run(c, r.json()["id"], 120)
+    out = run["position_outcome"]
+    assert run["status"] == "done" and out["success"], run["message"]
+    q = np.asarray(out["steps"][-1]["q_rad"])
+    tick = 2 * np.pi / 4096
+    assert np.allclose(q / tick - np.round(q / tick), 0.0, atol=1e-6)  # whole ticks of the simulated servos
+    true = np.asarray(twin_equilibrium(twin, q).platform_position)
+    assert np.linalg.norm(true - target) <= 0.1e-3, np.linalg.norm(true - target)

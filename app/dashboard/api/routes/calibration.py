@@ -13,7 +13,8 @@ router = APIRouter(prefix="/api/calibration", tags=["calibration"])
 
 
 def _public(setup) -> CalibrationPublic:
-    data = {"cameras": cameras_to_dict(list(setup.cameras))["cameras"], "source": setup.calibration_source}
+    data = {"cameras": cameras_to_dict(list(setup.cameras))["cameras"], "source": setup.calibration_source,
+            "registered": setup.cameras_registered}
     return CalibrationPublic.model_validate(data, strict=False)
 
 
