@@ -149,12 +149,18 @@ for (const b of document.querySelectorAll(".jog button")) {
     movePlatform(p);
   });
 }
+const CORRECTED_TITLE = "close the loop: the cameras measure the sphere after each move and the goal is corrected";
+const UNREGISTERED_NOTE = ". Camera poses not registered to the robot: the sphere lands 0.2 to 0.4 mm off " +
+  "(0.03 mm once the cameras are calibrated with the board on its fixture, in the Calibration card)";
 $("btn-go").addEventListener("click", () => {
   const p = ["tx", "ty", "tz"].map((id) => parseFloat($(id).value));
   if (p.some((v) => !Number.isFinite(v))) { $("platform-msg").textContent = "enter x, y and z in mm"; return; }
   if (!$("corrected").checked) { movePlatform(p); return; }
   api("POST", "/api/platform/corrected", { target_m: p.map((v) => v / 1000), tolerance_m: 0.0001 })
-    .then((r) => { $("platform-msg").textContent = `positioning run ${r.id}: the cameras close the loop (see Estimation)`; })
+    .then((r) => {
+      const caveat = state && !state.cameras.registered ? UNREGISTERED_NOTE : "";
+      $("platform-msg").textContent = `positioning run ${r.id}: the cameras close the loop (see Estimation)${caveat}`;
+    })
     .catch((e) => { $("platform-msg").textContent = "refused: " + e.message; });
 });
 let targetFilled = false;
@@ -217,12 +223,10 @@ function render(s) {
   $("pill-safe").className = "pill " + (s.model.safe ? "ok" : "bad");
   $("pill-model").textContent = s.robot.calibrated ? "calibrated" : "uncalibrated";
   $("pill-model").className = "pill " + (s.robot.calibrated ? "ok" : "warn");
-  $("model-note").textContent = (s.robot.calibrated ? "" :
+  $("model-note").textContent = s.robot.calibrated ? "" :
     "Model uncalibrated (nominal parameters): absolute joint estimates can be off by about 1.5 deg and untared " +
-    "forces by tenths of a newton; tared forces stay accurate. Calibrate the model in the Calibration card. ") +
-    (s.cameras.registered ? "" :
-    "Camera poses not registered to the robot: vision-corrected moves land 0.2 to 0.4 mm off (0.02 mm once the " +
-    "cameras are calibrated with the board on its fixture).");
+    "forces by tenths of a newton; tared forces stay accurate. Calibrate the model in the Calibration card.";
+  $("corrected").parentElement.title = CORRECTED_TITLE + (s.cameras.registered ? "" : UNREGISTERED_NOTE);
   $("q-present").textContent = fmt(s.joints.present_rad, DEG, 1) + " °";
   $("q-stale").hidden = !s.joints.stale;
   $("s-pos").textContent = fmt(s.platform.position_m, 1000, 2) + " mm";

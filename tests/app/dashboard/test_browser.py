@@ -151,7 +151,8 @@ def test_the_page_and_the_scene_on_a_tablet(context, live, viewport):
     assert frame.locator("[role=slider]").count() == 0
     note = page.locator("#model-note").inner_text().lower()
     assert page.locator("#pill-model").inner_text() == "uncalibrated" and "uncalibrated" in note
-    assert "camera poses not registered" in note  # the nominal cameras: what vision-corrected moves cost
+    # the nominal cameras: what a vision-corrected move costs with them, where it is asked for
+    assert "not registered" in page.locator("label:has(#corrected)").get_attribute("title")
     page.wait_for_timeout(1000)
     page.screenshot(path=str(ARTIFACTS / f"{viewport}.png"))
     page.close()
