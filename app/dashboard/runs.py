@@ -48,6 +48,8 @@ MAX_QUEUED = 16
 """Runs waiting at once; more are answered 429."""
 SETTLE_TIMEOUT_S = 10.0
 """A single estimate fails if the robot has not settled within this [s]."""
+AT_GOAL_WAIT_S = 0.5
+"""A positioning move waits this long [s] for the joints at the goal to the servos' resolution."""
 TRACK_DEFAULT_S = 3600.0
 PROGRESS_PERIOD_S = 0.05
 STORE_PERIOD_S = 0.5
@@ -343,12 +345,17 @@ class RunService:
         force = np.zeros(3) if req.force_n is None else np.asarray(req.force_n, dtype=float)
         done_steps = [0]
 
+        lattice = self.motion.command_lattice()  # goals to whole servo ticks, the best corner
+        # a correction of a tick or two is inside the goal tolerance that ends `moving`: the
+        # measurement waits for the joints at the goal to the servos' resolution
+        at_goal = GOAL_TOLERANCE if lattice is None else 0.6 * lattice[0]
+
         def move_to(q: np.ndarray) -> None:
             self._check(job)
             self._save_progress(job, "move", min(0.95, done_steps[0] / (req.max_corrections + 1)))
             self.motion.move_joints(q).result(10)  # Refused: the run fails with the motion's reason
             t0 = time.monotonic()
-            self._wait_settled(job)
+            self._wait_settled(job, at=np.asarray(q, dtype=float), within=at_goal)
             timings["settle_s"] += time.monotonic() - t0
 
         def observe() -> np.ndarray:
@@ -367,7 +374,6 @@ class RunService:
             return np.asarray(est.position, dtype=float)
 
         start = solve(config, np.asarray(self.hub.motion.q_present), force)
-        lattice = self.motion.command_lattice()  # goals to whole servo ticks, the best corner
         res = position_with_feedback(config, np.asarray(req.target_m), move_to, observe, force=force,
                                      tolerance=req.tolerance_m, max_corrections=req.max_corrections,
                                      initial=start if start.converged else None,
@@ -401,16 +407,22 @@ class RunService:
         q_after = np.array(self.hub.motion.q_present)
         return cap, 0.5 * (q_before + q_after)
 
-    def _wait_settled(self, job: _Job) -> None:
-        """Until the motion service reports the robot at its goal and still (or the timeout)."""
+    def _wait_settled(self, job: _Job, *, at: np.ndarray | None = None, within: float = GOAL_TOLERANCE) -> None:
+        """Until the motion service reports the robot at its goal and still (or the timeout);
+        with ``at``: and the joints within ``within`` [rad] of ``at``, or still AT_GOAL_WAIT_S
+        after the call (a servo that holds a tick or two off its goal
+        under load: the cameras then measure where it is)."""
         deadline = time.monotonic() + SETTLE_TIMEOUT_S
         seq = self.hub.seq
+        since = time.monotonic()
         while True:
             self._check(job)
             motion = self.hub.motion
             if motion.stopped:
                 raise Refused(f"the robot is stopped ({motion.stop_reason})")
-            if motion.settled:
+            there = at is None or float(np.max(np.abs(np.asarray(motion.q_present) - at))) <= within \
+                or time.monotonic() - since >= AT_GOAL_WAIT_S
+            if motion.settled and there:
                 return
             if time.monotonic() > deadline:
                 raise Refused(f"the robot did not settle within {SETTLE_TIMEOUT_S:g} s")

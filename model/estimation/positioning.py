@@ -155,8 +155,14 @@ def position_with_feedback(
             what = "the target" if k == 0 else f"the corrected goal {np.round(goal * 1e3, 3).tolist()} mm"
             return result(False, f"{what} cannot be reached: {r.message}")
         ik, prev = r, r
-        q = np.array(r.q) if joint_step is None else nearest_lattice_joints(
-            config, r, goal, joint_step, origin, force=F, moment=M)
+        if joint_step is None:
+            q, predicted = np.array(r.q), np.asarray(r.platform_position, dtype=float)
+        else:
+            q, predicted = nearest_lattice_joints(config, r, goal, joint_step, origin, force=F, moment=M)
+            if steps and np.array_equal(q, steps[-1].q):  # no whole tick brings the sphere nearer
+                return result(False, f"{steps[-1].error * 1e3:.4f} mm off at the nearest point the servos' "
+                                     f"{math.degrees(joint_step):.3f} deg steps reach (tolerance "
+                                     f"{tolerance * 1e3:.3f} mm)")
         move_to(q)
         m = np.asarray(observe(), dtype=float)
         if m.shape != (3,) or not np.all(np.isfinite(m)):
@@ -168,7 +174,9 @@ def position_with_feedback(
             return result(True, f"within {tolerance * 1e3:.3f} mm after {n} correction{'s' if n != 1 else ''}")
         if k == max_corrections:
             break
-        nxt = corrected_goal(goal, p, m, gain=gain)
+        # corrected from where the model puts the joints commanded (the goal itself without
+        # servo ticks): the sphere's offset from the model, not the last goal's rounding, carries over
+        nxt = corrected_goal(predicted, p, m, gain=gain)
         if float(np.linalg.norm(nxt - p)) > max_correction:
             return result(False, f"the correction {np.linalg.norm(nxt - p) * 1e3:.3f} mm exceeds max_correction "
                                  f"{max_correction * 1e3:.3f} mm: the measurement or the model is off")
@@ -177,17 +185,19 @@ def position_with_feedback(
 
 
 def nearest_lattice_joints(config: RobotConfig, ik: IKResult, goal: np.ndarray, step: float, origin: np.ndarray,
-                           *, force: np.ndarray, moment: np.ndarray) -> np.ndarray:
+                           *, force: np.ndarray, moment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Of the 8 joint vectors ``origin + k step`` around the IK solution (each joint rounded down
-    or up), the one whose model equilibrium puts the platform centre nearest ``goal`` [m]; only
-    converged ones inside the joint box count (the IK's own joints rounded to the nearest
-    step if none does). Hand-written: a 3-D integer search of 8 forward solves, 2 ms."""
+    or up), the one whose model equilibrium puts the platform centre nearest ``goal`` [m], and
+    that centre; only converged ones inside the joint box count (the IK's own joints rounded
+    to the nearest step if none does). Hand-written: a 3-D integer search of 8 forward solves,
+    2 ms."""
     from ..mechanics.solver import solve
 
     q = np.asarray(ik.q, dtype=float)
     k = (q - origin) / step
     lo, hi = np.floor(k), np.ceil(k)
     best, best_d = origin + np.round(k) * step, math.inf
+    best_p = np.asarray(solve(config, best, force, moment, initial=ik.equilibrium).platform_position, dtype=float)
     for corner in range(8):
         pick = np.array([(corner >> j) & 1 for j in range(3)], dtype=bool)
         qc = origin + np.where(pick, hi, lo) * step
@@ -198,8 +208,8 @@ def nearest_lattice_joints(config: RobotConfig, ik: IKResult, goal: np.ndarray, 
             continue
         d = float(np.linalg.norm(np.asarray(eq.platform_position) - goal))
         if d < best_d:
-            best, best_d = qc, d
-    return best
+            best, best_d, best_p = qc, d, np.asarray(eq.platform_position, dtype=float)
+    return best, best_p
 
 
 def measure_sphere(

@@ -114,7 +114,8 @@ def test_a_goal_between_ticks_goes_to_the_lattice_corner_the_model_puts_nearest_
     for _ in range(6):
         goal = np.asarray(solve(CFG, np.radians(rng.uniform(10, 70, 3))).platform_position) + rng.normal(0, 3e-5, 3)
         ik = solve_ik(CFG, goal)
-        q = nearest_lattice_joints(CFG, ik, goal, TICK, origin, force=np.zeros(3), moment=np.zeros(3))
+        q, p_q = nearest_lattice_joints(CFG, ik, goal, TICK, origin, force=np.zeros(3), moment=np.zeros(3))
+        assert np.allclose(p_q, solve(CFG, q).platform_position, atol=1e-9)
         k = (q - origin) / TICK
         assert np.allclose(k, np.round(k), atol=1e-9)  # whole ticks
         assert np.all(np.abs(q - ik.q) <= TICK + 1e-12)  # a corner of the IK solution's cell

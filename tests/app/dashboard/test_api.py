@@ -411,12 +411,15 @@ def test_a_vision_corrected_move_measures_the_sphere_after_each_move(home):
     assert out["corrections"] == 0 and len(out["steps"]) == 1  # the model alone lands within 2 mm
     assert out["open_loop_error_m"] == pytest.approx(out["error_m"]) and out["error_m"] < 2e-3
     assert np.linalg.norm(np.asarray(out["measured_m"]) - target) == pytest.approx(out["error_m"], abs=1e-9)
-    # a tolerance the cameras cannot confirm: every correction is made, and the run says it fell short
-    r = home.post("/api/platform/corrected", json={"target_m": target, "tolerance_m": 1e-5, "max_corrections": 2})
+    # a tolerance finer than the servos' ticks reach (0.088 deg: 0.06 to 0.1 mm at the sphere): the
+    # loop corrects until no whole tick brings the sphere nearer, and the run says it fell short
+    r = home.post("/api/platform/corrected", json={"target_m": target, "tolerance_m": 1e-5, "max_corrections": 3})
     run = wait_run(home, r.json()["id"], 120)
     out = run["position_outcome"]
-    assert run["status"] == "failed" and not out["success"] and len(out["steps"]) == 3 and out["corrections"] == 2
-    assert run["message"] == out["message"]
+    assert out is not None, run["message"]
+    assert run["status"] == "failed" and not out["success"] and 2 <= len(out["steps"]) <= 4
+    assert "nearest point the servos'" in out["message"] or out["corrections"] == 3, out["message"]
+    assert run["message"] == out["message"] and out["error_m"] < 0.1e-3
     for bad in ({"target_m": [0, 0]}, {"target_m": [0, 0, 0.15], "tolerance_m": 0}, {"target_m": [0, 0, 0.15],
                                                                                        "max_corrections": 10}):
         assert home.post("/api/platform/corrected", json=bad).status_code == 422

@@ -347,5 +347,10 @@ def test_registered_cameras_are_kept_by_the_model_calibration_and_put_the_sphere
     q = np.asarray(out["steps"][-1]["q_rad"])
     tick = 2 * np.pi / 4096
     assert np.allclose(q / tick - np.round(q / tick), 0.0, atol=1e-6)  # whole ticks of the simulated servos
-    true = np.asarray(twin_equilibrium(twin, q).platform_position)
+    # the truth: where the simulated servos really hold the joints (within their own deadband of the goal)
+    world = c.app.state.motion.robot.robot.simulator
+    q_true = world.true_q()
+    assert np.max(np.abs(q_true - q)) < 3 * tick
+    true = np.asarray(twin_equilibrium(twin, q_true).platform_position)
+    assert np.linalg.norm(true - np.asarray(out["measured_m"])) <= 0.03e-3  # the cameras' measurement is right
     assert np.linalg.norm(true - target) <= 0.1e-3, np.linalg.norm(true - target)
