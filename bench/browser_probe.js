@@ -2,11 +2,21 @@
 // `trirod bench dashboard`. viser decodes its WebSocket messages in a Web Worker and posts
 // them to the page; this wraps window.Worker to record, on the browser's clock, when scene
 // updates of given nodes reach the page and the animation frame after each (when three.js
-// draws them), and counts animation frames.
+// draws them), and counts animation frames and, of them, those in which WebGL drew (``drawn``:
+// the 3-D view's frames; a frame with nothing to draw is nearly free).
 (() => {
   if (!location.pathname.startsWith("/viser")) return;
   const nodes = { "/robot/rods": "rods", "/estimate/force": "force" };
-  const probe = { rods: [], force: [], frames: 0, batches: 0 };
+  const probe = { rods: [], force: [], frames: 0, drawn: 0, batches: 0 };
+  let drew = false;
+  for (const C of [window.WebGLRenderingContext, window.WebGL2RenderingContext]) {
+    if (!C) continue;
+    for (const name of ["drawArrays", "drawElements", "drawArraysInstanced", "drawElementsInstanced", "drawRangeElements"]) {
+      const orig = C.prototype[name];
+      if (typeof orig !== "function") continue;
+      C.prototype[name] = function (...args) { drew = true; return orig.apply(this, args); };
+    }
+  }
   window.__trirodProbe = probe;
   const now = () => performance.timeOrigin + performance.now();
   const OrigWorker = window.Worker;
@@ -32,6 +42,10 @@
   }
   ProbedWorker.prototype = OrigWorker.prototype;
   window.Worker = ProbedWorker;
-  const tick = () => { probe.frames += 1; requestAnimationFrame(tick); };
+  const tick = () => {
+    probe.frames += 1;
+    if (drew) { probe.drawn += 1; drew = false; }
+    requestAnimationFrame(tick);
+  };
   requestAnimationFrame(tick);
 })();
