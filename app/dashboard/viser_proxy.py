@@ -6,6 +6,10 @@ port). ``GET /viser/...`` forwards to its HTTP side (the single-file web client)
 to viser's WebSocket, with compression off and no size limit. The view is read-only (its
 GUI holds view options only); when the server needs a token the WebSocket needs it too
 (``trirod_token`` cookie or ``?token=``), as the page does.
+
+viser's page itself gets one addition: ``<script src="/static/viser_render.js">`` first in its
+``<head>``, before viser's own script, so that it can set the WebGL context's attributes and
+space the view's frames on a software renderer (issue 12: see that file).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import re
 
 import httpx
 import websockets
@@ -25,6 +30,15 @@ from .api.deps import token_matches
 log = logging.getLogger("trirod.viser_proxy")
 
 _HOP_HEADERS = {"content-encoding", "content-length", "transfer-encoding", "connection"}
+_HEAD = re.compile(rb"<head(\s[^>]*)?>", re.IGNORECASE)
+RENDER_SCRIPT = b'<script src="/static/viser_render.js"></script>'
+
+
+def with_render_script(html: bytes) -> bytes:
+    """viser's page with :data:`RENDER_SCRIPT` right after its ``<head>`` tag (first of all
+    scripts, a classic one: it runs before viser's module). Unchanged if there is no ``<head>``."""
+    m = _HEAD.search(html, 0, 8192)
+    return html if m is None else html[:m.end()] + RENDER_SCRIPT + html[m.end():]
 
 
 def make_router() -> APIRouter:
@@ -49,7 +63,10 @@ def make_router() -> APIRouter:
             return Response(f"3-D view unavailable: {exc}", status_code=503, media_type="text/plain")
         headers = {k: v for k, v in r.headers.items() if k.lower() not in _HOP_HEADERS}
         headers["cache-control"] = "no-cache"
-        return Response(r.content, status_code=r.status_code, headers=headers)
+        content = r.content
+        if r.status_code == 200 and r.headers.get("content-type", "").startswith("text/html"):
+            content = with_render_script(content)
+        return Response(content, status_code=r.status_code, headers=headers)
 
     async def viser_ws(ws: WebSocket) -> None:
         port = _port(ws.app)
