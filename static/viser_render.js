@@ -2,8 +2,9 @@
 // viser's own script by app/dashboard/viser_proxy.py. Issue 12: on a machine without a GPU
 // (WebGL in software: SwiftShader, llvmpipe) the view's frames took most of a core and
 // tracking from the page fell below 10 estimates/s. Two levers, each switchable for
-// measurement through window.__trirodRender = {msaa, preserve, capFps, tailFps, liftMs} set before this
-// script runs (null or absent: automatic):
+// measurement and tests through window.__trirodRender = {msaa, preserve, capFps, tailFps, liftMs,
+// renderer} set before this script runs (null or absent: automatic; renderer: the renderer's name
+// to decide by instead of the one WebGL reports):
 //
 // 1. WebGL context attributes. When the renderer is a software one (WEBGL_debug_renderer_info),
 //    the view's context is asked for without multisampling (antialias: false) and without
@@ -15,7 +16,9 @@
 //    the like). On a software renderer, frames requested through requestAnimationFrame are
 //    spaced: a frame that follows a new scene message (any message from a Worker of this page:
 //    viser decodes its WebSocket there) comes at least 1/capFps s (30 per s) after the previous
-//    one, any other frame at least 1/tailFps s (10 per s) after it. With a GPU nothing is spaced.
+//    one, any other frame at least 1/tailFps s (10 per s) after it; "the previous one" is the last
+//    frame in which WebGL drew (a frame that only ran other callbacks, such as a probe's counter,
+//    costs nothing and spends no budget). With a GPU nothing is spaced.
 //    Any pointer, touch, wheel or key event in the view lifts the budget for liftMs (1 s), so
 //    orbiting the camera stays as fluid as the machine allows. Every callback still runs, in
 //    order, with its frame's timestamp: only its frame may come later.
@@ -24,11 +27,11 @@
 (() => {
   "use strict";
   if (window.__trirodRenderState) return;
-  const opts = Object.assign({ msaa: null, preserve: null, capFps: null, tailFps: null, liftMs: 1000 }, window.__trirodRender || {});
+  const opts = Object.assign({ msaa: null, preserve: null, capFps: null, tailFps: null, liftMs: 1000, renderer: null }, window.__trirodRender || {});
   const SOFTWARE = /swiftshader|llvmpipe|softpipe|software|basic render/i;
   const state = window.__trirodRenderState = {
     renderer: null, software: null, contexts: [], capFps: 0, tailFps: 0, liftMs: opts.liftMs,
-    frames: 0, delayed: 0, messages: 0, liftedUntil: 0,
+    frames: 0, drawn: 0, delayed: 0, messages: 0, liftedUntil: 0,
   };
   const origGetContext = HTMLCanvasElement.prototype.getContext;
 
@@ -45,8 +48,8 @@
         if (lose) lose.loseContext();
       }
     } catch (e) { renderer = ""; }
-    state.renderer = renderer;
-    state.software = SOFTWARE.test(renderer);
+    state.renderer = opts.renderer !== null ? String(opts.renderer) : renderer;
+    state.software = SOFTWARE.test(state.renderer);
     state.capFps = opts.capFps !== null ? Number(opts.capFps) || 0 : (state.software ? 30 : 0);
     state.tailFps = opts.tailFps !== null ? Number(opts.tailFps) || 0 : (state.software ? 10 : 0);
     return state.software;
@@ -77,19 +80,33 @@
   let nextId = 1, rafId = null, timer = null, last = -Infinity, drawnMessages = 0;
   const SLACK_MS = 6;       // a frame due within this of now is asked for now (vsync jitter)
 
+  let drew = false;         // set by any WebGL draw call
+  for (const C of [window.WebGLRenderingContext, window.WebGL2RenderingContext]) {
+    if (!C) continue;
+    for (const name of ["drawArrays", "drawElements", "drawArraysInstanced", "drawElementsInstanced", "drawRangeElements"]) {
+      const orig = C.prototype[name];
+      if (typeof orig === "function") C.prototype[name] = function (...args) { drew = true; return orig.apply(this, args); };
+    }
+  }
+
+  let running = false;      // in a frame's callbacks: the next frame is decided after them
   function runFrame(t) {
     rafId = null;
-    last = t;
-    drawnMessages = state.messages;
+    const seen = state.messages;
     state.frames += 1;
     const cbs = pending;
     pending = new Map();
+    drew = false;
+    running = true;
     for (const cb of cbs.values()) {
       try { cb(t); } catch (e) { setTimeout(() => { throw e; }); }
     }
+    running = false;
+    if (drew) { last = t; drawnMessages = seen; state.drawn += 1; }
+    askFrame();
   }
   function askFrame() {
-    if (rafId !== null || timer !== null || pending.size === 0) return;
+    if (running || rafId !== null || timer !== null || pending.size === 0) return;
     const now = performance.now();
     const fps = state.messages !== drawnMessages ? state.capFps : state.tailFps;
     const wait = fps > 0 && now >= state.liftedUntil ? last + 1000 / fps - now - SLACK_MS : 0;
