@@ -247,3 +247,89 @@ def test_tare_uncertainty_stale_marks_and_reload(context, live):
     wait_for(lambda: "stale" in page.locator("#pill-force").get_attribute("class"), 15, what="the stale mark")
     assert "stale" in page.locator("#s-force").get_attribute("class")
     page.close()
+
+
+# --- the 3-D view's rendering budget (static/viser_render.js) ---------------------------------
+_RENDER_STATE_JS = """() => { const s = window.__trirodRenderState;
+  return s && {renderer: s.renderer, software: s.software, capFps: s.capFps, tailFps: s.tailFps,
+               contexts: s.contexts.map(({canvas, ...c}) => ({...c, view: canvas.hasAttribute("data-engine")}))}; }"""
+
+# a loop in the view's page that draws a point with WebGL in every animation frame it gets, as a
+# scene that changes all the time would; returns a function counting its frames over a window
+_DRAW_LOOP_JS = """() => {
+  const c = document.createElement("canvas"); c.width = c.height = 8; document.body.appendChild(c);
+  const gl = c.getContext("webgl");
+  const sh = (kind, src) => { const s = gl.createShader(kind); gl.shaderSource(s, src); gl.compileShader(s); return s; };
+  const prog = gl.createProgram();
+  gl.attachShader(prog, sh(gl.VERTEX_SHADER, "void main(){gl_Position=vec4(0.,0.,0.,1.);gl_PointSize=4.;}"));
+  gl.attachShader(prog, sh(gl.FRAGMENT_SHADER, "void main(){gl_FragColor=vec4(1.);}"));
+  gl.linkProgram(prog); gl.useProgram(prog);
+  const loop = window.__drawLoop = { frames: 0 };
+  const tick = () => { gl.clear(gl.COLOR_BUFFER_BIT); gl.drawArrays(gl.POINTS, 0, 1); loop.frames += 1; requestAnimationFrame(tick); };
+  requestAnimationFrame(tick);
+}"""
+_COUNT_JS = """async (ms) => { const s = window.__trirodRenderState;
+  const f0 = window.__drawLoop.frames, m0 = s.messages, t0 = performance.now();
+  await new Promise((r) => setTimeout(r, ms));
+  const dt = (performance.now() - t0) / 1000;
+  return [(window.__drawLoop.frames - f0) / dt, (s.messages - m0) / dt]; }"""
+
+
+def _view_frame(page):
+    frame = page.frame(url=lambda u: "/viser" in u)
+    assert frame is not None
+    return frame
+
+
+def test_the_3d_view_on_a_software_renderer_draws_without_msaa_and_a_touch_lifts_its_frame_budget(context, live):
+    _home(live)
+    page = _open(context, live, "landscape")
+    frame = _view_frame(page)
+    st = frame.evaluate(_RENDER_STATE_JS)
+    assert st["software"] and "SwiftShader" in st["renderer"], st  # headless Chromium: WebGL in software
+    assert st["capFps"] == 30 and st["tailFps"] == 10
+    assert any(c["view"] for c in st["contexts"]), st
+    assert all(not c["antialias"] and not c["preserveDrawingBuffer"] for c in st["contexts"]), st
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(page.frame_locator("#viser").locator("canvas[data-engine]").screenshot(),
+                                     np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert img.std() > 5  # the scene still draws
+    frame.evaluate(_DRAW_LOOP_JS)
+    page.wait_for_timeout(300)
+    idle, messages = frame.evaluate(_COUNT_JS, 2000)  # no one touches the view: frames as the budget allows
+    assert 3 <= idle <= min(31, 11 + messages), (idle, messages)  # 10 per s, more after scene messages
+    box = page.locator("#view").bounding_box()
+    x, y = _centre(box)
+    rates = []
+    for _ in range(3):  # a finger on the view: frames as fast as they come, for about 1 s
+        page.touchscreen.tap(x, y + 0.3 * box["height"])
+        rates.append(frame.evaluate(_COUNT_JS, 700)[0])
+    page.wait_for_timeout(1200)
+    again, messages = frame.evaluate(_COUNT_JS, 2000)
+    assert again <= min(31, 11 + messages), (again, messages)  # the budget holds again
+    frame.evaluate("(() => { const s = window.__trirodRenderState; s.saved = [s.capFps, s.tailFps]; s.capFps = s.tailFps = 0; })()")
+    free = frame.evaluate(_COUNT_JS, 1500)[0]  # what this machine does without a budget, now
+    frame.evaluate("(() => { const s = window.__trirodRenderState; [s.capFps, s.tailFps] = s.saved; })()")
+    lifted = max(rates)
+    assert free > 1.5 * max(idle, again), (free, idle, again)
+    assert lifted > 0.6 * free and lifted > 1.3 * max(idle, again), (lifted, rates, free, idle, again)
+    page.close()
+
+
+def test_with_a_gpu_the_3d_view_keeps_msaa_and_no_frame_budget(context, live):
+    page = context.new_page()
+    page.add_init_script("window.__trirodRender = {renderer: 'ANGLE (NVIDIA, NVIDIA GeForce GTX 1650 Direct3D11)'}")
+    page.set_viewport_size({"width": 1180, "height": 820})
+    page.goto(live.url + "/")
+    page.frame_locator("#viser").locator("canvas[data-engine]").wait_for(state="visible", timeout=40_000)
+    frame = _view_frame(page)
+    st = frame.evaluate(_RENDER_STATE_JS)
+    assert not st["software"] and st["capFps"] == 0 and st["tailFps"] == 0
+    view = [c for c in st["contexts"] if c["view"]]  # three.js's canvas: the contexts as viser asks for them
+    assert len(view) == 1 and view[0]["antialias"] and view[0]["preserveDrawingBuffer"], st
+    frame.evaluate(_DRAW_LOOP_JS)
+    page.wait_for_timeout(300)
+    assert frame.evaluate(_COUNT_JS, 1500)[0] >= 35  # not spaced: above the software budget's 30 per s
+    page.close()

@@ -15,6 +15,7 @@ from app.dashboard.main import create_app
 from app.dashboard.scene import FORCE_RGB, STALE_RGB
 from app.dashboard.settings import Settings, is_loopback
 from app.dashboard.store import INTERRUPTED_MESSAGE, RunStore, StoreError
+from app.dashboard.viser_proxy import RENDER_SCRIPT, with_render_script
 
 from ..conftest_helpers import wait_for
 from .._dashboard import SAFE_Q_DEG, client_for, make_settings, wait_run
@@ -138,6 +139,20 @@ def test_runs_survive_a_restart(tmp_path):
         cut = c.get(f"/api/estimations/{live}").json()
         assert cut["status"] == "failed" and cut["message"] == INTERRUPTED_MESSAGE
         assert cut["result"] is not None and cut["iterations"] >= 1  # its partial results are kept
+
+
+def test_the_3d_view_page_loads_the_render_script_before_viser(tmp_path):
+    """viser's page gets static/viser_render.js as its first script (it must run before viser's
+    to set the WebGL context's attributes and the frame budget)."""
+    assert with_render_script(b"<!doctype html><HTML><Head lang=x><meta charset=utf-8></head>") == (
+        b"<!doctype html><HTML><Head lang=x>" + RENDER_SCRIPT + b"<meta charset=utf-8></head>")
+    assert with_render_script(b"<header>no head</header>") == b"<header>no head</header>"
+    with TestClient(create_app(make_settings(tmp_path, enable_scene=True))) as c:
+        html = c.get("/viser/").content
+        assert html.count(RENDER_SCRIPT) == 1
+        assert html.find(b"<script") == html.find(RENDER_SCRIPT) < html.find(b"<script", html.find(RENDER_SCRIPT) + 1)
+        js = c.get("/static/viser_render.js")
+        assert js.status_code == 200 and b"__trirodRenderState" in js.content
 
 
 def test_the_3d_view_through_one_port_is_a_view_only(tmp_path):
