@@ -23,6 +23,10 @@ Also, for the reader: the command -> rods path without the browser (a loopback W
 client of the proxy). The rods follow the servos' *measured* joints, so every figure
 includes the (simulated) servo's response, about 13 ms to its first encoder count.
 
+``TRIROD_BENCH_RENDER`` (JSON, e.g. ``{"capFps": 0, "tailFps": 0}``) sets the options of the 3-D
+view's rendering levers (``window.__trirodRender``, :file:`static/viser_render.js`) to measure
+them one by one; ``TRIROD_BENCH_SERVE_ARGS`` adds arguments to ``trirod serve``.
+
 Bounded: at most 40 latency samples, a few seconds per rate, a 3-minute start-up limit.
 Loopback addresses only.
 """
@@ -158,7 +162,7 @@ async ([durationMs, periodMs, lo, hi]) => {
   const p = window.__trirodProbe;
   const now = () => performance.timeOrigin + performance.now();
   const t0 = now();
-  const f0 = p.frames;
+  const f0 = p.frames, d0 = p.drawn;
   let k = 0, refused = 0;
   while (now() - t0 < durationMs) {
     const phase = ((now() - t0) / 1000) % 1;                   // a 1 s back-and-forth sweep (a finger)
@@ -175,7 +179,7 @@ async ([durationMs, periodMs, lo, hi]) => {
   const gaps = [];
   for (let i = 1; i < inWindow.length; i++) gaps.push(inWindow[i] - inWindow[i - 1]);
   return {commands: k, refused, updates: inWindow.length, window_ms: t1 - t0 - 300,
-          frames: p.frames - f0, duration_ms: t1 - t0, gaps};
+          frames: p.frames - f0, drawn: p.drawn - d0, duration_ms: t1 - t0, gaps};
 }
 """
 
@@ -192,6 +196,10 @@ def _browser_measurements(url: str, port: int, *, samples: int, jog_s: float) ->
                 viewport={"width": 1180, "height": 820},
             )
             try:
+                render = os.environ.get("TRIROD_BENCH_RENDER")
+                if render:
+                    ctx.add_init_script(f"window.__trirodRender = {json.dumps(json.loads(render))};")
+                    out["render_options"] = json.loads(render)
                 ctx.add_init_script(path=str(PROBE_JS))
                 page = ctx.new_page()
                 page.goto(url + "/")
@@ -199,6 +207,9 @@ def _browser_measurements(url: str, port: int, *, samples: int, jog_s: float) ->
                 frame = page.frame(url=lambda u: "/viser" in u)
                 assert frame is not None
                 page.wait_for_timeout(1500)
+                out["render"] = frame.evaluate("(s => s && {renderer: s.renderer, software: s.software, capFps: s.capFps, "
+                                               "tailFps: s.tailFps, contexts: s.contexts.map(({canvas, ...c}) => c)})"
+                                               "(window.__trirodRenderState)")
                 # 1. command -> rods in the browser
                 msg, drawn, reply, errors = [], [], [], []
                 for k in range(samples):
@@ -228,6 +239,7 @@ def _browser_measurements(url: str, port: int, *, samples: int, jog_s: float) ->
                 out["jogging"] = {
                     "scene_update_rate_hz": jog["updates"] / window_s if window_s > 0 else 0.0,
                     "render_rate_hz": jog["frames"] / (jog["duration_ms"] / 1000.0),
+                    "drawn_rate_hz": jog["drawn"] / (jog["duration_ms"] / 1000.0),
                     "max_gap_s": (gaps[-1] / 1000.0) if gaps else None,
                     "median_gap_s": (statistics.median(gaps) / 1000.0) if gaps else None,
                     **jog,
@@ -287,6 +299,22 @@ def _tap_and_time(page, selector: str, kind: str, timeout_s: float = 30.0) -> fl
     return None
 
 
+def _chromium_cpu() -> tuple[float, float] | None:
+    """(CPU seconds so far of every Chromium process below this one, monotonic time), or None
+    off Linux (reads /proc). A process that ends between two readings drops out."""
+    try:
+        from .browser_cpu import _TICK, _descendants, _kind
+        total = 0.0
+        for pid in _descendants(os.getpid()):
+            if _kind(pid) == "browser" and b"chromium" not in Path(f"/proc/{pid}/cmdline").read_bytes():
+                continue  # this process, Playwright's driver, trirod serve
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / _TICK
+        return total, time.monotonic()
+    except OSError:
+        return None
+
+
 def _tablet_measurements(page, url: str, port: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     page.evaluate(_WATCH_JS)
@@ -324,9 +352,13 @@ def _tablet_measurements(page, url: str, port: int) -> dict[str, Any]:
     t0 = page.evaluate("performance.now()")
     page.locator("#btn-est-force").tap()
     page.wait_for_timeout(2000)  # the run starts, the pipeline fills
-    n1, t1 = page.evaluate("window.__watch.force.length"), page.evaluate("performance.now()")
+    view = page.frame(url=lambda u: "/viser" in u)
+    drawn = "window.__trirodProbe.drawn"
+    n1, t1, d1 = page.evaluate("window.__watch.force.length"), page.evaluate("performance.now()"), view.evaluate(drawn)
+    cpu0 = _chromium_cpu()
     page.wait_for_timeout(6000)
-    n2, t2 = page.evaluate("window.__watch.force.length"), page.evaluate("performance.now()")
+    cpu1 = _chromium_cpu()
+    n2, t2, d2 = page.evaluate("window.__watch.force.length"), page.evaluate("performance.now()"), view.evaluate(drawn)
     state = _request(port, "GET", "/api/state")[1]
     run = state["active_run"]
     if run is not None:
@@ -336,6 +368,8 @@ def _tablet_measurements(page, url: str, port: int) -> dict[str, Any]:
         "estimates_per_s": (n2 - n1) / ((t2 - t1) / 1000.0),
         "server_rate_hz": None if run is None else run["rate_hz"], "estimates": n2 - n0,
         "kind": "force, tared, 3-D", "since_tap_s": (t2 - t0) / 1000.0,
+        "view_drawn_frames_per_s": (d2 - d1) / ((t2 - t1) / 1000.0),
+        "chromium_cores": None if cpu0 is None else (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1]),
     }
     _request(port, "PUT", "/api/simulation/load", {"force_n": [0.0, 0.0, 0.0]})
     return out
