@@ -116,10 +116,12 @@ def measure(window_s: float = 8.0, init_js: str | None = None) -> dict[str, Any]
                 def window(label: str) -> None:
                     pids = _descendants(root)
                     f0, n0 = frame.evaluate("window.__trirodProbe.drawn"), page.evaluate("window.__watch.force.length")
+                    b0 = frame.evaluate("window.__trirodProbe.batches")
                     s0, t0 = _threads(pids), time.monotonic()
                     time.sleep(window_s)
                     s1, t1 = _threads(_descendants(root)), time.monotonic()
                     f1, n1 = frame.evaluate("window.__trirodProbe.drawn"), page.evaluate("window.__watch.force.length")
+                    b1 = frame.evaluate("window.__trirodProbe.batches")
                     rs = frame.evaluate("window.__trirodRenderState ? (({renderer, software, capFps, contexts}) => "
                                         "({renderer, software, capFps, contexts: contexts.map(({canvas, ...c}) => c)}))"
                                         "(window.__trirodRenderState) : null")
@@ -130,6 +132,7 @@ def measure(window_s: float = 8.0, init_js: str | None = None) -> dict[str, Any]
                     out[label] = {"cores_total": round(sum(cpu.values()), 3),
                                   "cores_by_process": {k: round(v, 3) for k, v in by_kind.items()},
                                   "cores_by_thread": cpu, "drawn_frames_per_s": (f1 - f0) / (t1 - t0), "render": rs,
+                                  "scene_batches_per_s": (b1 - b0) / (t1 - t0),
                                   "estimates_per_s": (n1 - n0) / (t1 - t0)}
 
                 window("idle")

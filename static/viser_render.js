@@ -16,7 +16,7 @@
 //    the like). On a software renderer, frames requested through requestAnimationFrame are
 //    spaced: a frame that follows a new scene message (any message from a Worker of this page:
 //    viser decodes its WebSocket there) comes at least 1/capFps s (30 per s) after the previous
-//    one, any other frame at least 1/tailFps s (10 per s) after it; "the previous one" is the last
+//    one, any other frame at least 1/tailFps s (4 per s) after it; "the previous one" is the last
 //    frame in which WebGL drew (a frame that only ran other callbacks, such as a probe's counter,
 //    costs nothing and spends no budget). With a GPU nothing is spaced.
 //    Any pointer, touch, wheel or key event in the view lifts the budget for liftMs (1 s), so
@@ -51,7 +51,7 @@
     state.renderer = opts.renderer !== null ? String(opts.renderer) : renderer;
     state.software = SOFTWARE.test(state.renderer);
     state.capFps = opts.capFps !== null ? Number(opts.capFps) || 0 : (state.software ? 30 : 0);
-    state.tailFps = opts.tailFps !== null ? Number(opts.tailFps) || 0 : (state.software ? 10 : 0);
+    state.tailFps = opts.tailFps !== null ? Number(opts.tailFps) || 0 : (state.software ? 4 : 0);
     return state.software;
   }
 

@@ -287,7 +287,7 @@ def test_the_3d_view_on_a_software_renderer_draws_without_msaa_and_a_touch_lifts
     frame = _view_frame(page)
     st = frame.evaluate(_RENDER_STATE_JS)
     assert st["software"] and "SwiftShader" in st["renderer"], st  # headless Chromium: WebGL in software
-    assert st["capFps"] == 30 and st["tailFps"] == 10
+    assert st["capFps"] == 30 and st["tailFps"] == 4
     assert any(c["view"] for c in st["contexts"]), st
     assert all(not c["antialias"] and not c["preserveDrawingBuffer"] for c in st["contexts"]), st
     import cv2
@@ -299,7 +299,7 @@ def test_the_3d_view_on_a_software_renderer_draws_without_msaa_and_a_touch_lifts
     frame.evaluate(_DRAW_LOOP_JS)
     page.wait_for_timeout(300)
     idle, messages = frame.evaluate(_COUNT_JS, 2000)  # no one touches the view: frames as the budget allows
-    assert 3 <= idle <= min(31, 11 + messages), (idle, messages)  # 10 per s, more after scene messages
+    assert 1.5 <= idle <= min(31, 5 + messages), (idle, messages)  # 4 per s, more after scene messages
     box = page.locator("#view").bounding_box()
     x, y = _centre(box)
     rates = []
@@ -308,7 +308,7 @@ def test_the_3d_view_on_a_software_renderer_draws_without_msaa_and_a_touch_lifts
         rates.append(frame.evaluate(_COUNT_JS, 700)[0])
     page.wait_for_timeout(1200)
     again, messages = frame.evaluate(_COUNT_JS, 2000)
-    assert again <= min(31, 11 + messages), (again, messages)  # the budget holds again
+    assert again <= min(31, 5 + messages), (again, messages)  # the budget holds again
     frame.evaluate("(() => { const s = window.__trirodRenderState; s.saved = [s.capFps, s.tailFps]; s.capFps = s.tailFps = 0; })()")
     free = frame.evaluate(_COUNT_JS, 1500)[0]  # what this machine does without a budget, now
     frame.evaluate("(() => { const s = window.__trirodRenderState; [s.capFps, s.tailFps] = s.saved; })()")
