@@ -20,27 +20,27 @@ _bearer = HTTPBearer(auto_error=False, description="the server's token (trirod s
                                                    "or change state")
 
 
-def get_hub(request: Request) -> Hub:
+async def get_hub(request: Request) -> Hub:
     return request.app.state.hub
 
 
-def get_motion(request: Request) -> MotionService:
+async def get_motion(request: Request) -> MotionService:
     return request.app.state.motion
 
 
-def get_previews(request: Request) -> PreviewService:
+async def get_previews(request: Request) -> PreviewService:
     return request.app.state.previews
 
 
-def get_runs(request: Request) -> RunService:
+async def get_runs(request: Request) -> RunService:
     return request.app.state.runs
 
 
-def get_store(request: Request) -> RunStore:
+async def get_store(request: Request) -> RunStore:
     return request.app.state.store
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -51,7 +51,7 @@ def token_matches(settings: Settings, given: str) -> bool:
     return hmac.compare_digest(given.encode(), settings.token.encode())
 
 
-def require_token(request: Request,
+async def require_token(request: Request,
                   credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
     """Requests that move the robot or change state carry ``Authorization: Bearer TOKEN``
     (or the ``trirod_token`` cookie the dashboard page sets) when the server has a token."""

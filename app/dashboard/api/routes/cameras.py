@@ -29,7 +29,7 @@ def list_cameras(hub: HubDep, previews: PreviewsDep) -> CamerasPublic:
                304: {"description": "the preview named by If-None-Match is still the latest"},
                **errors(404, 422, 503, e503="no camera source, or no frame yet")},
 )
-def camera_frame(
+async def camera_frame(  # async: no blocking call, and the previews poll it ~30 times a second (no thread hop)
     hub: HubDep,
     previews: PreviewsDep,
     index: int = Path(..., ge=0, le=63),
