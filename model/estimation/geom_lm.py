@@ -272,9 +272,14 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
             gain = _model_gain(config, obs, fit, opts.huber_px, len(u.parameters), geo.JOINT_SAMPLING)
             tol = None if gain is None else unc.propagate(gain, u)
         if tol is not None:
-            # the pixel noise's own covariance: the cluster-robust one stands for the model's
-            # misfit, which the model's covariance now carries
-            if fit.covariance_noise is not None:
+            # the pixel noise's own covariance: the misfit (smooth along the rods: edge biases,
+            # the model's mismatch) is what the model's covariance carries for the joints. With
+            # the misfit's AR(1)-inflated covariance added too, the calibrated joints' 95 %
+            # intervals covered 0.98 to 0.99 on the twin (sd 1.4x the error); with the pixel
+            # noise alone, 0.97. (An untared force keeps the misfit's: without it 0.90.)
+            if fit.covariance_pixel is not None:
+                cov_noise = fit.covariance_pixel
+            elif fit.covariance_noise is not None:
                 cov_noise = fit.covariance_noise
             cov = cov_noise + tol
     return JointEstimate(

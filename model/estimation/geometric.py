@@ -435,6 +435,8 @@ class FitResult:
     inflation: float
     stages: list = field(default_factory=list)
     covariance_noise: np.ndarray | None = None
+    covariance_pixel: np.ndarray | None = None
+    """The pixel noise's alone (:func:`pixel_noise_covariance`), without the misfit."""
     """The Gauss-Newton covariance alone (the pixel noise, AR(1) along the rods); ``covariance``
     is the cluster-robust one of an absolute fit when that is larger (it then holds the model's
     misfit too, which :mod:`.uncertainty` models on its own)."""
@@ -626,12 +628,13 @@ def fit(
     try:
         cov, sandwich = robust_covariance(J, r, ok, huber_px, layout, clustered=reference is None)
         cov_noise = cov
+        cov_pixel = pixel_noise_covariance(J, r, ok, huber_px, layout)
         # absolute fits: the misfit is the model's (lengths, shading), smooth along each rod:
         # the cluster-robust covariance when it is the larger
         if sandwich is not None and np.trace(sandwich) > np.trace(cov):
             cov = sandwich
     except np.linalg.LinAlgError:
-        cov = cov_noise = None
+        cov = cov_noise = cov_pixel = None
     n_sel = int(sum(u.sum() for u in sel.use))
     coverage = n_ok / max(n_sel, 1)
     rms = float(np.sqrt(np.mean(rok**2))) if n_ok else math.inf
@@ -639,7 +642,31 @@ def fit(
     return FitResult(x=x, eq=ev.view(x).eq, success=bool(converged), message=res.message,
                      n_solves=ev.n_solves, covariance=cov, rms_px=rms, inlier_fraction=inl, n_used=n_ok,
                      coverage=coverage, residuals=fr, selection=sel, inflation=infl, stages=stages,
-                     covariance_noise=cov_noise)
+                     covariance_noise=cov_noise, covariance_pixel=cov_pixel)
+
+
+def pixel_noise_covariance(J: np.ndarray, r: np.ndarray, ok: np.ndarray, huber_px: float,
+                           layout: tuple[int, int, int]) -> np.ndarray:
+    """The Gauss-Newton covariance ``s^2 (J^T W J)^-1`` of the pixel noise alone: ``s^2`` from
+    the differences of neighbouring nodes' residuals along each rod (``mean(dr^2) / 2``),
+    which a misfit smooth along the rod (edge bias from shading, the model's mismatch) leaves
+    out. On the twin an absolute fit's residuals are 0.4 to 0.5 px RMS, correlated along the
+    rods (rho > 0.9), around 0.09 px of noise: the misfit is the model covariance's to carry
+    (:mod:`.uncertainty`), not this one's. Raises :class:`numpy.linalg.LinAlgError` when
+    ``J^T W J`` is singular."""
+    rok = r[ok]
+    w = np.minimum(1.0, huber_px / np.maximum(np.abs(rok), 1e-12))
+    Jw = J[ok] * np.sqrt(w)[:, None]
+    Hinv = np.linalg.inv(Jw.T @ Jw)
+    C, R, M = layout
+    rr, kk = r.reshape(C, R, M), ok.reshape(C, R, M)
+    both = kk[:, :, 1:] & kk[:, :, :-1]
+    d = (rr[:, :, 1:] - rr[:, :, :-1])[both]
+    if d.size < 2:
+        dof = max(int(ok.sum()) - J.shape[1], 1)
+        return float(np.sum(w * rok**2) / dof) * Hinv
+    wd = np.minimum(1.0, huber_px / np.maximum(np.abs(d) / math.sqrt(2.0), 1e-12))
+    return float(np.sum(wd * d**2) / (2.0 * max(d.size - 1, 1))) * Hinv
 
 
 def robust_covariance(J: np.ndarray, r: np.ndarray, ok: np.ndarray, huber_px: float, layout: tuple[int, int, int],

@@ -165,3 +165,29 @@ def test_a_model_uncertainty_round_trips_through_its_json_form_and_bad_ones_are_
         uncertainty_from_dict(bad, 2)
     with pytest.raises(InvalidRequest, match="expected an object"):
         uncertainty_from_dict([], 2)
+
+
+def test_the_pixel_noise_covariance_leaves_out_a_misfit_smooth_along_the_rods():
+    """Residuals = a misfit smooth along each rod (0.5 px, as an absolute fit's on the twin) +
+    white noise of 0.09 px: the pixel-noise covariance is the noise's own (to 10 %), the
+    AR(1)-inflated one is tens of times larger."""
+    from model.estimation.geometric import pixel_noise_covariance, robust_covariance
+
+    rng = np.random.default_rng(3)
+    C, R, M, n = 2, 3, 200, 3
+    J = rng.normal(size=(C * R * M, n))
+    t = np.linspace(0.0, 1.0, M)
+    smooth = np.concatenate([0.5 * np.sin(2 * np.pi * (t + rng.uniform())) for _ in range(C * R)])
+    sigma = 0.09
+    r = smooth + rng.normal(0.0, sigma, C * R * M)
+    ok = np.ones(C * R * M, bool)
+    ok[::17] = False
+    hinv = np.linalg.inv(J[ok].T @ J[ok])
+    pix = pixel_noise_covariance(J, r, ok, 2.0, (C, R, M))
+    assert np.allclose(pix, sigma**2 * hinv, rtol=0.1)
+    gn, _ = robust_covariance(J, r, ok, 2.0, (C, R, M), clustered=False)
+    assert np.trace(gn) > 20 * np.trace(pix)
+    # white noise alone: both agree
+    r_white = rng.normal(0.0, sigma, C * R * M)
+    assert np.allclose(pixel_noise_covariance(J, r_white, ok, 2.0, (C, R, M)),
+                       robust_covariance(J, r_white, ok, 2.0, (C, R, M), clustered=False)[0], rtol=0.15)
