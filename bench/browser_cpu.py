@@ -26,7 +26,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from .dashboard import _WATCH_JS, CHROMIUM, CHROMIUM_ARGS, PROBE_JS, _request, _Server
+from .dashboard import _WATCH_JS, PROBE_JS, _request, _Server, launch_tablet
 
 _TICK = os.sysconf("SC_CLK_TCK")
 
@@ -96,10 +96,7 @@ def measure(window_s: float = 8.0, init_js: str | None = None) -> dict[str, Any]
     out: dict[str, Any] = {"window_s": window_s, "init_js": init_js}
     try:
         with sync_playwright() as p:
-            ctx = p.chromium.launch_persistent_context(
-                profile, executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, has_touch=True,
-                viewport={"width": 1180, "height": 820},
-            )
+            ctx = launch_tablet(p, profile)
             try:
                 if init_js:
                     ctx.add_init_script(path=init_js)

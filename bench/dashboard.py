@@ -184,6 +184,15 @@ async ([durationMs, periodMs, lo, hi]) => {
 """
 
 
+def launch_tablet(playwright, profile: str):
+    """The bench's tablet: Debian's Chromium, headless, touch events, a 1180 x 820 landscape
+    viewport, in the persistent profile folder ``profile``."""
+    return playwright.chromium.launch_persistent_context(
+        profile, executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, has_touch=True,
+        viewport={"width": 1180, "height": 820},
+    )
+
+
 def _browser_measurements(url: str, port: int, *, samples: int, jog_s: float) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
@@ -191,10 +200,7 @@ def _browser_measurements(url: str, port: int, *, samples: int, jog_s: float) ->
     out: dict[str, Any] = {}
     try:
         with sync_playwright() as p:
-            ctx = p.chromium.launch_persistent_context(
-                profile, executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, has_touch=True,
-                viewport={"width": 1180, "height": 820},
-            )
+            ctx = launch_tablet(p, profile)
             try:
                 render = os.environ.get("TRIROD_BENCH_RENDER")
                 if render:
