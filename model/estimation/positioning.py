@@ -35,7 +35,7 @@ from ..errors import InvalidRequest
 from ..imaging.camera import Camera
 from ..mechanics.config import RobotConfig
 from ..mechanics.ik import IKOptions, IKResult, solve_ik
-from ..mechanics.solver import Equilibrium, _vec3
+from ..mechanics.solver import Equilibrium, _vec3, solve
 from .sphere import SphereEstimate, SphereOptions, locate_sphere
 
 DEFAULT_TOLERANCE = 0.05e-3
@@ -191,13 +191,10 @@ def nearest_lattice_joints(config: RobotConfig, ik: IKResult, goal: np.ndarray, 
     that centre; only converged ones inside the joint box count (the IK's own joints rounded
     to the nearest step if none does). Hand-written: a 3-D integer search of 8 forward solves,
     2 ms."""
-    from ..mechanics.solver import solve
-
     q = np.asarray(ik.q, dtype=float)
     k = (q - origin) / step
     lo, hi = np.floor(k), np.ceil(k)
-    best, best_d = origin + np.round(k) * step, math.inf
-    best_p = np.asarray(solve(config, best, force, moment, initial=ik.equilibrium).platform_position, dtype=float)
+    best, best_d, best_p = None, math.inf, None
     for corner in range(8):
         pick = np.array([(corner >> j) & 1 for j in range(3)], dtype=bool)
         qc = origin + np.where(pick, hi, lo) * step
@@ -209,6 +206,9 @@ def nearest_lattice_joints(config: RobotConfig, ik: IKResult, goal: np.ndarray, 
         d = float(np.linalg.norm(np.asarray(eq.platform_position) - goal))
         if d < best_d:
             best, best_d, best_p = qc, d, np.asarray(eq.platform_position, dtype=float)
+    if best is None:
+        best = origin + np.round(k) * step
+        best_p = np.asarray(solve(config, best, force, moment, initial=ik.equilibrium).platform_position, dtype=float)
     return best, best_p
 
 
