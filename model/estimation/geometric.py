@@ -645,6 +645,14 @@ def fit(
                      covariance_noise=cov_noise, covariance_pixel=cov_pixel)
 
 
+def _huber_normal_inverse(J: np.ndarray, rok: np.ndarray, ok: np.ndarray,
+                          huber_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Huber weights of the used residuals ``rok``, the weighted Jacobian and ``(J^T W J)^-1``."""
+    w = np.minimum(1.0, huber_px / np.maximum(np.abs(rok), 1e-12))
+    Jw = J[ok] * np.sqrt(w)[:, None]
+    return w, Jw, np.linalg.inv(Jw.T @ Jw)
+
+
 def pixel_noise_covariance(J: np.ndarray, r: np.ndarray, ok: np.ndarray, huber_px: float,
                            layout: tuple[int, int, int]) -> np.ndarray:
     """The Gauss-Newton covariance ``s^2 (J^T W J)^-1`` of the pixel noise alone: ``s^2`` from
@@ -655,9 +663,7 @@ def pixel_noise_covariance(J: np.ndarray, r: np.ndarray, ok: np.ndarray, huber_p
     (:mod:`.uncertainty`), not this one's. Raises :class:`numpy.linalg.LinAlgError` when
     ``J^T W J`` is singular."""
     rok = r[ok]
-    w = np.minimum(1.0, huber_px / np.maximum(np.abs(rok), 1e-12))
-    Jw = J[ok] * np.sqrt(w)[:, None]
-    Hinv = np.linalg.inv(Jw.T @ Jw)
+    w, _, Hinv = _huber_normal_inverse(J, rok, ok, huber_px)
     C, R, M = layout
     rr, kk = r.reshape(C, R, M), ok.reshape(C, R, M)
     both = kk[:, :, 1:] & kk[:, :, :-1]
@@ -678,9 +684,7 @@ def robust_covariance(J: np.ndarray, r: np.ndarray, ok: np.ndarray, huber_px: fl
     None). Raises :class:`numpy.linalg.LinAlgError` when ``J^T W J`` is singular."""
     rok = r[ok]
     n = J.shape[1]
-    w = np.minimum(1.0, huber_px / np.maximum(np.abs(rok), 1e-12))
-    Jw = J[ok] * np.sqrt(w)[:, None]
-    Hinv = np.linalg.inv(Jw.T @ Jw)
+    w, Jw, Hinv = _huber_normal_inverse(J, rok, ok, huber_px)
     dof = max(int(ok.sum()) - n, 1)
     s2 = float(np.sum(w * rok**2) / dof)
     cov = s2 * _ar1_inflation(r, ok, layout) * Hinv

@@ -74,11 +74,16 @@ def _check_against_monte_carlo(G, Sigma, deltas, dps, what, floor):
     assert np.all((ratio > 0.25) & (ratio < 2.6)), (what, ratio)
 
 
+def _design_sigma(params, idx):
+    """The design spread's covariance of the drawn parameters ``idx`` (the others held)."""
+    return np.diag([params[k].design_sd ** 2 if k in idx else 0.0 for k in range(len(params))])
+
+
 def test_joint_covariance_from_the_model_matches_a_monte_carlo(draws):
     params, idx, ref0, _, out = draws
     G = ref0.details["model_gain"]
     assert G.shape == (3, len(params))
-    Sigma = np.diag([params[k].design_sd ** 2 if k in idx else 0.0 for k in range(len(params))])
+    Sigma = _design_sigma(params, idx)
     dps = np.array([d[0] for d in out])
     _check_against_monte_carlo(G, Sigma, np.array([d[1] for d in out]), dps, "joints [rad]", 2e-4)
 
@@ -88,7 +93,7 @@ def test_tared_force_covariance_from_the_model_matches_a_monte_carlo(draws):
     params, idx, _, f0, out = draws
     G = f0.details["model_gain"]
     assert G.shape == (3, len(params))
-    Sigma = np.diag([params[k].design_sd ** 2 if k in idx else 0.0 for k in range(len(params))])
+    Sigma = _design_sigma(params, idx)
     dps = np.array([d[0] for d in out])
     _check_against_monte_carlo(G, Sigma, np.array([d[2] for d in out]), dps, "tared force [N]", 2e-4)
 
