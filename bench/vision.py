@@ -11,7 +11,10 @@ equilibrium, by the fast path and by the reference path (``reference=True``), ti
 alternately in the same run so both see the same load; target 50 ms per pair. Wall-clock
 medians and p95, the process CPU time per pair (all threads) and the load average at the
 start and the end say how busy the machine was. The fast pair is formed in the calling
-thread (the default) and, alternately, with ``parallel=True`` over all Numba threads.
+thread (the default) and, alternately, with ``parallel=True`` over all Numba threads, and
+``still_scene_pair``: the pair of a scene that stands still, its mean images kept
+(``twin_expected_images`` once, then ``expose_expected`` per frame: the same images, noise
+and quantisation only; what the simulated robot's cameras do while the robot holds).
 ``preview``: the same pair at the dashboard's preview width (480 px), with one Numba
 thread as in its preview process and with all threads; target 10 ms.
 """
@@ -115,7 +118,7 @@ def _twin_figures(seed: int, q: np.ndarray, quick: bool) -> dict:
     import numba
 
     from model.imaging.camera import default_cameras
-    from model.imaging.twin import make_twin, twin_equilibrium, twin_images
+    from model.imaging.twin import expose_expected, make_twin, twin_equilibrium, twin_expected_images, twin_images
 
     load_start = os.getloadavg()
     t0 = time.perf_counter()
@@ -129,7 +132,9 @@ def _twin_figures(seed: int, q: np.ndarray, quick: bool) -> dict:
     n_ref = 3 if quick else 15
     per_ref = 2 if quick else 4  # fast pairs timed between two reference pairs
     twin_images(twin, q, equilibrium=teq, rng=noise, parallel=True)
-    fast, fast_cpu, ref, ref_cpu, par, par_cpu = [], [], [], [], [], []
+    means = twin_expected_images(twin, q, equilibrium=teq)
+    expose_expected(twin, means, noise)
+    fast, fast_cpu, ref, ref_cpu, par, par_cpu, still, still_cpu = [], [], [], [], [], [], [], []
     for _ in range(n_ref):
         w, c = _timed(lambda: twin_images(twin, q, equilibrium=teq, rng=noise, reference=True))
         ref.append(w)
@@ -141,6 +146,9 @@ def _twin_figures(seed: int, q: np.ndarray, quick: bool) -> dict:
             w, c = _timed(lambda: twin_images(twin, q, equilibrium=teq, rng=noise, parallel=True))
             par.append(w)
             par_cpu.append(c)
+            w, c = _timed(lambda: expose_expected(twin, means, noise))
+            still.append(w)
+            still_cpu.append(c)
     with_solve = time_calls(lambda: twin_images(twin, q, rng=noise), repeats=2 if quick else 6)
     out = {
         "numba_threads": numba.get_num_threads(),
@@ -155,6 +163,10 @@ def _twin_figures(seed: int, q: np.ndarray, quick: bool) -> dict:
         "reference_image_pair_from_equilibrium": summary(ref),
         "reference_image_pair_from_equilibrium_cpu_s_median": float(np.median(ref_cpu)),
         "speedup_median": float(np.median(ref) / np.median(fast)),
+        "still_scene_pair": summary(still),
+        "still_scene_pair_cpu_s_median": float(np.median(still_cpu)),
+        "still_scene_means_s": summary(time_calls(lambda: twin_expected_images(twin, q, equilibrium=teq),
+                                                  repeats=2 if quick else 6)),
         "image_pair_with_solve": summary(with_solve),
     }
     out["meets_target"] = out["image_pair_from_equilibrium"]["median_s"] <= 0.050

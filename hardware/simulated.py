@@ -46,6 +46,7 @@ class SimulatedWorld:
         self.q_source: Callable[[], np.ndarray] = (
             simulator.joint_angles if simulator is not None else (lambda: np.zeros(3)))
         self._board: tuple[Any, np.ndarray, np.ndarray] | None = None
+        self._still = _StillScene()
 
     def set_load(self, force: Sequence[float] = (0.0, 0.0, 0.0), moment: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         """Change the external load on the simulated platform."""
@@ -64,16 +65,28 @@ class SimulatedWorld:
         return np.asarray(self.q_source(), dtype=float)
 
     def render(self) -> list[np.ndarray]:
-        """The twin's camera images of the present true state (with the board, while one is held)."""
-        from model.imaging.twin import twin_images
+        """The twin's camera images of the present true state (with the board, while one is held).
+
+        While the true state stands still (the servos holding, the load unchanged) the
+        scene's mean images are kept and each frame draws only its sensor noise: the same
+        images as casting the scene again (:func:`model.imaging.twin.expose_expected`), at a
+        quarter of the cost."""
+        from model.imaging.twin import expose_expected, twin_expected_images, twin_images
 
         with self._lock:
             force, moment = self.force.copy(), self.moment.copy()
             board = self._board
         q = np.clip(self.true_q(), self.twin.config.joint_min, self.twin.config.joint_max)
-        if board is None:
+        if board is not None:
+            return self._render_with_board(q, force, moment, *board)
+        state = (q.tobytes(), force.tobytes(), moment.tobytes())
+        means, compute = self._still.lookup(state)
+        if compute:
+            means = twin_expected_images(self.twin, q, force, moment)
+            self._still.keep(state, means)
+        if means is None:
             return twin_images(self.twin, q, force, moment, rng=self._rng)
-        return self._render_with_board(q, force, moment, *board)
+        return expose_expected(self.twin, means, self._rng)
 
     # --- a printed calibration board held in the workspace (camera calibration) ------------
     def hold_board(self, board: Any, R_world_board: np.ndarray, t_world_board: np.ndarray) -> None:
@@ -133,6 +146,33 @@ class SimulatedWorld:
             return inner(q)
 
         return load
+
+
+class _StillScene:
+    """The twin's mean images of one true state, kept while that state repeats.
+
+    A state that two renders in a row show stands still: its means are computed once and kept
+    until another state comes (a moving robot never pays for them)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._last: tuple | None = None
+        self._kept: tuple[tuple, list[np.ndarray] | None] | None = None
+
+    def lookup(self, state: tuple) -> tuple[list[np.ndarray] | None, bool]:
+        """(the kept means of ``state`` or None, whether they should be computed now: the
+        render before showed ``state`` too and none are kept)."""
+        with self._lock:
+            if self._kept is not None and self._kept[0] == state:
+                return self._kept[1], False  # (None kept: this twin has no mean images)
+            standing, self._last = self._last == state, state
+            if not standing:
+                self._kept = None
+            return None, standing
+
+    def keep(self, state: tuple, means: list[np.ndarray] | None) -> None:
+        with self._lock:
+            self._kept = (state, means)
 
 
 def make_simulated_robot(config: Any = None, *, transport: str = "inprocess", cameras: bool = True,

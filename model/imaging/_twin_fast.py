@@ -906,6 +906,30 @@ def _mix64(z):  # pragma: no cover - numba
     return z ^ (z >> np.uint64(31))
 
 
+@njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def _expose_row(row, y, W, nq, noisy, key, table, fw, rn2, gain, black, z, out_row):  # pragma: no cover - numba
+    """Row ``y`` of mean radiance ``row`` (W values) to DN in ``out_row``: electrons
+    max(mean, 0) * full_well plus N(0, electrons + read_noise^2) when ``noisy`` (deviates
+    from ``table`` by SplitMix64 of ``key`` and the pixel index, four pixels per draw, into
+    the scratch ``z`` of 4 ceil(W / 4) values; zeros when not ``noisy``), rounded, saturated.
+    One definition for :func:`_form_band` and :func:`expose_mean` (the same image from both)."""
+    zero = np.float32(0.0)
+    top = np.float32(255.0)
+    if noisy:
+        base = np.uint64(key) + np.uint64(y) * np.uint64(nq) * _GOLDEN
+        for q in range(nq):
+            h = _mix64(base + np.uint64(q) * _GOLDEN)
+            z[4 * q] = table[np.int64(h & np.uint64(0xFFFF))]
+            z[4 * q + 1] = table[np.int64((h >> np.uint64(16)) & np.uint64(0xFFFF))]
+            z[4 * q + 2] = table[np.int64((h >> np.uint64(32)) & np.uint64(0xFFFF))]
+            z[4 * q + 3] = table[np.int64(h >> np.uint64(48))]
+    for x in range(W):
+        e = max(row[x], zero) * fw
+        e += z[x] * math.sqrt(e + rn2)
+        dn = min(max(e * gain + black, zero), top)
+        out_row[x] = np.uint8(np.rint(dn))
+
+
 @njit(cache=True, fastmath=True, error_model="numpy")
 def _form_band(ty0, ty1, tile_start, tile_prims, cast_mask, fg_mask, row_mask, row_read_mask, out_mask,
                kind, obj, prm, nobj, mats, grid, step, origin, fx, light, background, vig, kern, still,
@@ -936,8 +960,6 @@ def _form_band(ty0, ty1, tile_start, tile_prims, cast_mask, fg_mask, row_mask, r
     rn2 = np.float32(read_noise * read_noise)
     gain = np.float32(255.0 / full_well)
     black = np.float32(black_level)
-    zero = np.float32(0.0)
-    top = np.float32(255.0)
     nq = (W + 3) // 4
     D, BS, BT, BN, COL, WK, NEW, TMP, IDX, slow, present, order = _scratch(nobj, tile)
     fgs = np.empty((tile, W), np.float32)
@@ -994,19 +1016,7 @@ def _form_band(ty0, ty1, tile_start, tile_prims, cast_mask, fg_mask, row_mask, r
                 for x in range(W):
                     out_f32[y, x] = row[x]
                 continue
-            if noisy:
-                base = np.uint64(key) + np.uint64(y) * np.uint64(nq) * _GOLDEN
-                for q in range(nq):
-                    h = _mix64(base + np.uint64(q) * _GOLDEN)
-                    z[4 * q] = table[np.int64(h & np.uint64(0xFFFF))]
-                    z[4 * q + 1] = table[np.int64((h >> np.uint64(16)) & np.uint64(0xFFFF))]
-                    z[4 * q + 2] = table[np.int64((h >> np.uint64(32)) & np.uint64(0xFFFF))]
-                    z[4 * q + 3] = table[np.int64(h >> np.uint64(48))]
-            for x in range(W):
-                e = max(row[x], zero) * fw
-                e += z[x] * math.sqrt(e + rn2)
-                dn = min(max(e * gain + black, zero), top)
-                out_u8[y, x] = np.uint8(np.rint(dn))
+            _expose_row(row, y, W, nq, noisy, key, table, fw, rn2, gain, black, z, out_u8[y])
 
 
 @njit(cache=True, parallel=True, error_model="numpy", nogil=True)
@@ -1034,3 +1044,20 @@ def form_image_serial(bands, tile_start, tile_prims, cast_mask, fg_mask, row_mas
                    out_mask, kind, obj, prm, nobj, mats, grid, step, origin, fx, light, background, vig, kern,
                    still, still_scale, static_obj, full_well, read_noise, black_level, noisy, key, table,
                    out_u8, out_f32)
+
+
+@njit(cache=True, fastmath=True, error_model="numpy", nogil=True)
+def expose_mean(mean, full_well, read_noise, black_level, noisy, key, table, out_u8):  # pragma: no cover - numba
+    """An 8-bit image into ``out_u8`` (H, W) from the mean radiance ``mean`` (H, W) float32 that
+    :func:`form_image` gives into its ``out_f32``: the noise and quantisation of its ``out_u8``
+    path, the same deviates for the same ``key``, so the same image as :func:`form_image` with
+    ``out_u8``, at the cost of the exposure alone (a scene that has not moved is not cast again)."""
+    H, W = mean.shape
+    nq = (W + 3) // 4
+    fw = np.float32(full_well)
+    rn2 = np.float32(read_noise * read_noise)
+    gain = np.float32(255.0 / full_well)
+    black = np.float32(black_level)
+    z = np.zeros(4 * nq, np.float32)
+    for y in range(H):
+        _expose_row(mean[y], y, W, nq, noisy, key, table, fw, rn2, gain, black, z, out_u8[y])

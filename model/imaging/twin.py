@@ -53,6 +53,7 @@ version left to rounding).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -883,3 +884,55 @@ def twin_images(
                      background=opt.background, parallel=parallel)
         for cam, opt, g, v, bv, st in zip(twin.cameras, twin.optics, twin.ray_grids, twin.vignettes, blurred, layers)
     ]
+
+
+def twin_expected_images(
+    twin: Twin,
+    q,
+    force=(0.0, 0.0, 0.0),
+    moment=(0.0, 0.0, 0.0),
+    *,
+    equilibrium=None,
+) -> list[np.ndarray] | None:
+    """The true cameras' images of the true robot before noise and quantisation: mean
+    radiance (H, W) float32 per camera (:func:`expected_image`), for :func:`expose_expected`.
+    A scene that stands still (the robot holding its joints and load) need not be cast again
+    for each frame: only its sensor noise changes. None when the fast path does not apply
+    (a twin with defocus, :func:`twin_images`' slow path)."""
+    if any(o.defocus_px > 0 for o in twin.optics):
+        return None
+    eq = equilibrium if equilibrium is not None else twin_equilibrium(twin, q, force, moment)
+    scene = scene_from_equilibrium(eq)
+    materials = dict(twin.materials) or None
+    n = len(twin.cameras)
+    blurred = twin.blurred_vignettes or (None,) * n
+    layers = twin.static_layers or (None,) * n
+    means = []
+    for cam, opt, g, v, bv, st in zip(twin.cameras, twin.optics, twin.ray_grids, twin.vignettes, blurred, layers):
+        mean = expected_image(cam, scene, opt, grid=g, vignette=v, blurred_vignette=bv, static=st,
+                              materials=materials, background=opt.background)
+        mean.flags.writeable = False
+        means.append(mean)
+    return means
+
+
+def expose_expected(twin: Twin, means: Sequence[np.ndarray], rng: np.random.Generator | int | None = 0) -> list[np.ndarray]:
+    """8-bit images from :func:`twin_expected_images`' means: the noise and quantisation of
+    the fast path, one key drawn from ``rng`` per image as :func:`render_image` draws it, so
+    the same images as :func:`twin_images` of the same scene with the same generator state
+    (``rng`` None: noiseless)."""
+    if len(means) != len(twin.cameras):
+        raise InvalidRequest(f"means: expected {len(twin.cameras)} images (one per camera), got {len(means)}")
+    if not isinstance(rng, np.random.Generator) and rng is not None:
+        rng = np.random.default_rng(rng)
+    out = []
+    for mean, cam, opt in zip(means, twin.cameras, twin.optics):
+        if mean.shape != (cam.height, cam.width) or mean.dtype != np.float32 or not mean.flags.c_contiguous:
+            raise InvalidRequest(f"means: expected C-contiguous float32 images ({cam.height}, {cam.width}), "
+                                 f"got {mean.dtype} {mean.shape}")
+        key = np.uint64(rng.integers(0, 2**64, dtype=np.uint64)) if rng is not None else np.uint64(0)
+        image = np.empty((cam.height, cam.width), np.uint8)
+        fast.expose_mean(mean, float(opt.full_well), float(opt.read_noise), float(opt.black_level), rng is not None,
+                         key, fast.NORMAL_TABLE, image)
+        out.append(image)
+    return out

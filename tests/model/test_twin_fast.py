@@ -25,12 +25,14 @@ from model.imaging.twin import (
     Material,
     Optics,
     expected_image,
+    expose_expected,
     make_twin,
     ray_grid,
     render_image,
     render_radiance,
     static_layer,
     twin_equilibrium,
+    twin_expected_images,
     twin_images,
     vignetting_map,
 )
@@ -183,6 +185,36 @@ def test_noise_free_images_agree_and_noisy_ones_are_reproducible(twin, monkeypat
     for x, y, w in zip(a, split, banded):
         np.testing.assert_array_equal(x, y)
         np.testing.assert_array_equal(x, w)
+
+
+def test_a_still_scene_exposed_from_its_kept_means_gives_the_same_images(twin):
+    """Mean images kept and exposed again: bit for bit the images of casting the scene each
+    time, noisy (same generator state, same images; the next state, the next images) and
+    noise-free; each frame its own noise."""
+    q, force = np.radians([25.0, 40.0, 10.0]), (0.1, -0.05, -0.3)
+    eq = twin_equilibrium(twin, q, force)
+    means = twin_expected_images(twin, q, force, equilibrium=eq)
+    assert [m.shape for m in means] == [(c.height, c.width) for c in twin.cameras]
+    assert all(m.dtype == np.float32 and not m.flags.writeable for m in means)
+    cast, kept = np.random.default_rng(11), np.random.default_rng(11)
+    frames = []
+    for _ in range(3):
+        a = twin_images(twin, q, force, equilibrium=eq, rng=cast)
+        b = expose_expected(twin, means, kept)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+        frames.append(b)
+    assert np.any(frames[0][0] != frames[1][0])  # a new frame, new noise
+    for x, y in zip(twin_images(twin, q, force, equilibrium=eq, rng=None), expose_expected(twin, means, None)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_kept_means_of_another_shape_are_refused(twin):
+    means = twin_expected_images(twin, np.zeros(3))
+    with pytest.raises(InvalidRequest, match="one per camera"):
+        expose_expected(twin, means[:1], 0)
+    with pytest.raises(InvalidRequest, match="float32"):
+        expose_expected(twin, [m[::2, ::2] for m in means], 0)
 
 
 def test_maps_of_another_camera_are_refused(twin):
