@@ -23,6 +23,18 @@ async function api(method, path, body) {
   return data;
 }
 
+// Write to the page only what changed. A state message comes up to 20 times a second and most
+// of it repeats; a write, even of the same text, costs a style pass, a layout and a paint, which
+// on a tablet (or beside the server, composited in software) is CPU the estimates need.
+function setText(el, v) { if (el.textContent !== v) el.textContent = v; }
+function setProp(el, prop, v) { if (el[prop] !== v) el[prop] = v; }  // className, title, hidden, disabled, value
+const styled = new WeakMap();  // element -> {property: value last written} (style reads come back normalised)
+function setStyle(el, prop, v) {
+  let m = styled.get(el);
+  if (!m) { m = {}; styled.set(el, m); }
+  if (m[prop] !== v) { m[prop] = v; el.style[prop] = v; }
+}
+
 const fmt = (a, k, n) => a.map((v) => (v * k).toFixed(n)).join(", ");
 const pm = (a, s, k, n) => a.map((v, i) => (v * k).toFixed(n) + (s ? " ± " + (2 * s[i] * k).toFixed(n) : "")).join(", ");
 const clock = (t) => new Date(t * 1000).toLocaleTimeString();
@@ -56,9 +68,10 @@ class JointControl {
   fraction(v) { return (v - this.lo) / (this.hi - this.lo); }
   set(v, always) {
     this.value = Math.min(this.hi, Math.max(this.lo, v));
-    this.thumb.style.left = (100 * this.fraction(this.value)) + "%";
-    this.slider.setAttribute("aria-valuenow", this.value.toFixed(1));
-    if (always || document.activeElement !== this.box) this.box.value = this.value.toFixed(1);
+    setStyle(this.thumb, "left", (100 * this.fraction(this.value)) + "%");
+    const text = this.value.toFixed(1);
+    if (this.slider.getAttribute("aria-valuenow") !== text) this.slider.setAttribute("aria-valuenow", text);
+    if (always || document.activeElement !== this.box) setProp(this.box, "value", text);
   }
   down(e) {
     if (e.button !== undefined && e.button > 0) return;
@@ -100,10 +113,10 @@ class JointControl {
   }
   showBand(band, goal) {
     const [a, b] = band;
-    this.band.style.left = (100 * this.fraction(a)) + "%";
-    this.band.style.width = (100 * (this.fraction(b) - this.fraction(a))) + "%";
-    this.band.title = `safe here: ${a.toFixed(1)} to ${b.toFixed(1)} deg`;
-    this.goalMark.style.left = (100 * this.fraction(goal)) + "%";
+    setStyle(this.band, "left", (100 * this.fraction(a)) + "%");
+    setStyle(this.band, "width", (100 * (this.fraction(b) - this.fraction(a))) + "%");
+    setProp(this.band, "title", `safe here: ${a.toFixed(1)} to ${b.toFixed(1)} deg`);
+    setStyle(this.goalMark, "left", (100 * this.fraction(goal)) + "%");
   }
 }
 const joints = [];
@@ -112,7 +125,7 @@ for (let i = 0; i < 3; i++) {
   $("joint-rows").appendChild(row);
   joints.push(new JointControl(i, row));
 }
-function jointMessage(text) { $("joint-msg").textContent = text; }
+function jointMessage(text) { setText($("joint-msg"), text); }
 
 // One command in flight; the latest wish waits. A command moves one joint from the goal the
 // robot has accepted (not from what the other controls show), so a refused value is never sent again.
@@ -213,57 +226,61 @@ function render(s) {
   state = s;
   const stopped = s.mode === "stopped";
   const lost = !s.robot.connected;
-  $("pill-mode").textContent = stopped ? "STOPPED" : lost ? "bus lost" : (s.joints.moving ? "moving" : "ready");
-  $("pill-mode").className = "pill " + (stopped || lost ? "bad" : "ok");
-  $("pill-mode").title = stopped ? `${s.stop.reason} (${s.stop.source})` : s.robot.fault;
-  $("btn-release").hidden = !stopped;
+  setText($("pill-mode"), stopped ? "STOPPED" : lost ? "bus lost" : (s.joints.moving ? "moving" : "ready"));
+  setProp($("pill-mode"), "className", "pill " + (stopped || lost ? "bad" : "ok"));
+  setProp($("pill-mode"), "title", stopped ? `${s.stop.reason} (${s.stop.source})` : s.robot.fault);
+  setProp($("btn-release"), "hidden", !stopped);
   const stress = s.model.max_stress_pa === null ? "" : ` ${(s.model.max_stress_pa / 1e9).toFixed(2)} GPa`;
-  $("pill-safe").textContent = (s.model.safe ? "safe" : "NOT SAFE") + stress;
-  $("pill-safe").title = `max bending stress / limit (yield / safety factor): ${stress} / ${(s.model.safe_stress_pa / 1e9).toFixed(2)} GPa`;
-  $("pill-safe").className = "pill " + (s.model.safe ? "ok" : "bad");
-  $("pill-model").textContent = s.robot.calibrated ? "calibrated" : "uncalibrated";
-  $("pill-model").className = "pill " + (s.robot.calibrated ? "ok" : "warn");
-  $("model-note").textContent = s.robot.calibrated ? "" :
+  setText($("pill-safe"), (s.model.safe ? "safe" : "NOT SAFE") + stress);
+  setProp($("pill-safe"), "title", `max bending stress / limit (yield / safety factor): ${stress} / ${(s.model.safe_stress_pa / 1e9).toFixed(2)} GPa`);
+  setProp($("pill-safe"), "className", "pill " + (s.model.safe ? "ok" : "bad"));
+  setText($("pill-model"), s.robot.calibrated ? "calibrated" : "uncalibrated");
+  setProp($("pill-model"), "className", "pill " + (s.robot.calibrated ? "ok" : "warn"));
+  setText($("model-note"), s.robot.calibrated ? "" :
     "Model uncalibrated (nominal parameters): absolute joint estimates can be off by about 1.5 deg and untared " +
-    "forces by tenths of a newton; tared forces stay accurate. Calibrate the model in the Calibration card.";
-  $("corrected").parentElement.title = CORRECTED_TITLE + (s.cameras.registered ? "" : UNREGISTERED_NOTE);
-  $("q-present").textContent = fmt(s.joints.present_rad, DEG, 1) + " °";
-  $("q-stale").hidden = !s.joints.stale;
-  $("s-pos").textContent = fmt(s.platform.position_m, 1000, 2) + " mm";
+    "forces by tenths of a newton; tared forces stay accurate. Calibrate the model in the Calibration card.");
+  setProp($("corrected").parentElement, "title", CORRECTED_TITLE + (s.cameras.registered ? "" : UNREGISTERED_NOTE));
+  setText($("q-present"), fmt(s.joints.present_rad, DEG, 1) + " °");
+  setProp($("q-stale"), "hidden", !s.joints.stale);
+  setText($("s-pos"), fmt(s.platform.position_m, 1000, 2) + " mm");
   if (!targetFilled) { ["tx", "ty", "tz"].forEach((id, k) => { $(id).value = (s.platform.position_m[k] * 1000).toFixed(1); }); targetFilled = true; }
-  $("s-stress").textContent = s.model.max_stress_pa === null ? "model not solved" :
-    `${(s.model.max_stress_pa / 1e9).toFixed(2)} / ${(s.model.safe_stress_pa / 1e9).toFixed(2)} GPa` + (s.model.stable === false ? " unstable" : "");
+  setText($("s-stress"), s.model.max_stress_pa === null ? "model not solved" :
+    `${(s.model.max_stress_pa / 1e9).toFixed(2)} / ${(s.model.safe_stress_pa / 1e9).toFixed(2)} GPa` + (s.model.stable === false ? " unstable" : ""));
   for (const j of joints) { j.follow(false); j.showBand(s.joints.safe_band_deg[j.i], s.joints.commanded_deg[j.i]); }
   renderEstimates(s);
   renderRun(s);
   if (s.message && s.message.startsWith("refused")) jointMessage(s.message);
   const noEst = !!s.estimators_unavailable;
-  for (const id of ["btn-est-joints", "btn-set-ref", "btn-est-force"]) $(id).disabled = noEst || stopped;
-  $("cam-msg").textContent = s.cameras.unavailable || "";
+  for (const id of ["btn-est-joints", "btn-set-ref", "btn-est-force"]) setProp($(id), "disabled", noEst || stopped);
+  setText($("cam-msg"), s.cameras.unavailable || "");
+  if (previewWorker && s.cameras.preview_seq !== previewSeq) {  // new previews: the worker fetches them now
+    previewSeq = s.cameras.preview_seq;
+    previewWorker.postMessage({ type: "seq", seq: previewSeq });
+  }
 }
 
 function renderEstimates(s) {
   const e = s.estimates;
   const qe = e.joints;
-  $("s-qest").textContent = qe ? pm(qe.q_rad, qe.q_std_rad, DEG, 2) + " °" + (qe.reliable ? "" : " (unreliable)") : "-";
+  setText($("s-qest"), qe ? pm(qe.q_rad, qe.q_std_rad, DEG, 2) + " °" + (qe.reliable ? "" : " (unreliable)") : "-");
   $("s-qest").classList.toggle("stale", !!(qe && e.joints_stale));
-  $("s-qest").title = qe && e.joints_stale ? "stale: the robot moved since these images" : (qe ? qe.message : "");
+  setProp($("s-qest"), "title", qe && e.joints_stale ? "stale: the robot moved since these images" : (qe ? qe.message : ""));
   const fe = e.force;
   const pill = $("pill-force");
   if (fe) {
     const n = fe.force_norm_n;
     const sn = fe.force_std_n ? 2 * Math.sqrt(fe.force_n.reduce((a, v, i) => a + (v / Math.max(n, 1e-12) * fe.force_std_n[i]) ** 2, 0)) : null;
-    pill.textContent = `F ${n.toFixed(3)}` + (sn !== null ? ` ± ${sn.toFixed(3)}` : "") + " N";
-    pill.className = "pill " + (!fe.reliable ? "bad" : e.force_stale ? "stale" : "warn");
-    pill.title = (e.force_stale ? "stale: the robot moved since these images. " : "") + (fe.reliable ? "" : fe.message);
-    $("s-force").textContent = `(${pm(fe.force_n, fe.force_std_n, 1, 3)}) N` + (fe.tared ? `, tared on ${fe.reference_run_id}` : ", untared") +
-      (fe.reliable ? "" : " (unreliable)");
-  } else { pill.textContent = "F -"; pill.className = "pill"; $("s-force").textContent = "-"; }
+    setText(pill, `F ${n.toFixed(3)}` + (sn !== null ? ` ± ${sn.toFixed(3)}` : "") + " N");
+    setProp(pill, "className", "pill " + (!fe.reliable ? "bad" : e.force_stale ? "stale" : "warn"));
+    setProp(pill, "title", (e.force_stale ? "stale: the robot moved since these images. " : "") + (fe.reliable ? "" : fe.message));
+    setText($("s-force"), `(${pm(fe.force_n, fe.force_std_n, 1, 3)}) N` + (fe.tared ? `, tared on ${fe.reference_run_id}` : ", untared") +
+      (fe.reliable ? "" : " (unreliable)"));
+  } else { setText(pill, "F -"); setProp(pill, "className", "pill"); setText($("s-force"), "-"); }
   $("s-force").classList.toggle("stale", !!(fe && e.force_stale));
   const ref = s.reference;
-  $("s-ref").textContent = ref ? `${ref.run_id}, ${clock(ref.captured_at)} at (${fmt(ref.q_rad, DEG, 2)})°` + (ref.stale ? " (the robot moved away: set a new one here)" : "") : "none: tared forces need one";
+  setText($("s-ref"), ref ? `${ref.run_id}, ${clock(ref.captured_at)} at (${fmt(ref.q_rad, DEG, 2)})°` + (ref.stale ? " (the robot moved away: set a new one here)" : "") : "none: tared forces need one");
   $("s-ref").classList.toggle("stale", !!(ref && ref.stale));
-  $("ref-warning").textContent = ref && ref.load_warning ? "warning: " + ref.load_warning : "";
+  setText($("ref-warning"), ref && ref.load_warning ? "warning: " + ref.load_warning : "");
   if (fe && fe.reliable && fe.captured_at && plotted !== fe.captured_at) {
     plotted = fe.captured_at;
     plotBuf.push([fe.captured_at, ...fe.force_n, ...(fe.force_std_n || [0, 0, 0])]);
@@ -274,13 +291,13 @@ function renderEstimates(s) {
 
 function renderRun(s) {
   const run = s.active_run;
-  $("btn-cancel").disabled = !run;
-  $("run-progress").value = run ? run.progress : 0;
-  for (const el of $("run-phase").children) el.className = run && el.dataset.phase === run.phase ? "on" : "";
+  setProp($("btn-cancel"), "disabled", !run);
+  setProp($("run-progress"), "value", run ? run.progress : 0);
+  for (const el of $("run-phase").children) setProp(el, "className", run && el.dataset.phase === run.phase ? "on" : "");
   if (run) {
-    $("run-msg").textContent = `${run.kind} (${run.method}): ${run.phase}` +
-      (run.track ? `, ${run.iterations} estimates` + (run.rate_hz ? `, ${run.rate_hz.toFixed(1)} per s` : "") : ` ${(100 * run.progress).toFixed(0)} %`);
-  } else if (lastRunId && s.message) { $("run-msg").textContent = s.message; }
+    setText($("run-msg"), `${run.kind} (${run.method}): ${run.phase}` +
+      (run.track ? `, ${run.iterations} estimates` + (run.rate_hz ? `, ${run.rate_hz.toFixed(1)} per s` : "") : ` ${(100 * run.progress).toFixed(0)} %`));
+  } else if (lastRunId && s.message) { setText($("run-msg"), s.message); }
   if (lastRunId !== (run && run.id)) { lastRunId = run && run.id; refreshRuns(); }
 }
 
@@ -349,12 +366,13 @@ function connectStream() {
 }
 
 // ---------------------------------------------------------------- cameras
+let previewWorker = null, previewSeq = null;
 const previewAges = [];  // [s] how old each shown preview was when it appeared (read by the benchmark)
 window.__previewAges = previewAges;
 function startCameras(list) {
   const box = $("cams");
   box.replaceChildren();
-  const worker = new Worker("/static/previews_worker.js");
+  const worker = previewWorker = new Worker("/static/previews_worker.js");
   const caps = new Map();
   worker.onmessage = (ev) => {
     const m = ev.data, cap = caps.get(m.index);

@@ -158,6 +158,29 @@ def test_the_page_and_the_scene_on_a_tablet(context, live, viewport):
     page.close()
 
 
+def test_previews_are_fetched_when_new_not_polled_and_follow_a_move(context, live):
+    """The previews worker fetches a camera's preview when the state stream announces a new one:
+    a resting robot costs the tablet only the slow fallback poll (about one request a second per
+    camera, where a 60 ms poll made 33), and a move still shows within a fraction of a second."""
+    _home(live)
+    page = _open(context, live, "portrait", scene=False)
+    seqs = "Array.from(document.querySelectorAll('#cams canvas')).map(c => c.dataset.seq)"
+    wait_for(lambda: all(page.evaluate(seqs)), 30, what="camera panels")
+    frames = []
+    page.on("request", lambda r: frames.append(r.url) if "/frame.jpg" in r.url else None)
+    page.wait_for_timeout(1500)  # the last move's previews settle
+    frames.clear()
+    page.wait_for_timeout(4000)
+    assert len(frames) <= 2 * 5, frames  # at rest: the fallback alone (2 cameras, 1 per s)
+    shown = page.evaluate(seqs)
+    ages_before = page.evaluate("window.__previewAges.length")
+    assert _api(live, "PUT", "/api/joints", {"q_deg": [6.0, 0.0, 0.0]}).status_code == 200
+    wait_for(lambda: all(a != b for a, b in zip(page.evaluate(seqs), shown)), 5, what="new previews on both panels")
+    ages = page.evaluate(f"window.__previewAges.slice({ages_before})")
+    assert ages and max(ages) < 0.5, ages  # shown within half a second of being taken
+    page.close()
+
+
 def test_a_sideways_drag_of_the_thumb_jogs_the_joint(context, live):
     _home(live)
     page = _open(context, live, "portrait", scene=False)
