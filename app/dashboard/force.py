@@ -80,14 +80,13 @@ class ForceStream:
                 self._failing = str(exc)
             return
         self._failing = ""
-        text = msg.to_json()
         now = time.monotonic()
         with self._lock:
-            subscribers = list(self._subscribers)
-        for sub in subscribers:
-            if now - sub.last >= sub.period:
-                sub.last = now
-                sub.loop.call_soon_threadsafe(_offer, sub.queue, text)
+            due = [sub for sub in self._subscribers if now - sub.last >= sub.period]
+        text = msg.to_json() if due else ""  # encoded once, and only for a subscriber due a message
+        for sub in due:
+            sub.last = now
+            sub.loop.call_soon_threadsafe(_offer, sub.queue, text)
         if now - self._last_hub >= HUB_PERIOD_S:
             self._last_hub = now
             self._seq += 1
