@@ -39,7 +39,10 @@ def test_compliance_matches_central_differences_of_solves(eq):
 
 def test_compliance_equals_the_model_sensitivities(eq):
     lin = linearize(eq)
-    assert np.allclose(compliance_from(eq, lin), sensitivities(eq, lin).compliance, rtol=1e-12, atol=1e-18)
+    C, S = compliance_from(eq, lin), sensitivities(eq, lin).compliance
+    # entries that are zero by symmetry come out as rounding residue (1e-14 of entries of
+    # 1e-2 to 2) and differ between the two paths' sums: compared to the matrix's scale
+    assert np.allclose(C, S, rtol=1e-12, atol=1e-13 * np.abs(S).max())
 
 
 def test_probe_stiffness_agrees_with_the_linearization(eq):
