@@ -16,8 +16,9 @@ Starts ``trirod serve`` (simulated robot) as a subprocess on a free loopback por
 4. as a tablet user meets them, on the page with touch events: vertical swipes that start on
    the joint sliders (the robot must not move: 0 moves), the button-to-result time of
    "Set unloaded reference" and of a tared "Estimate force" (target <= 1 s), tracking
-   estimates per second shown by the page with "track" on (target >= 10), and how old the
-   camera previews are when the page shows them while jogging (target <= 0.3 s).
+   estimates per second shown by the page with "track" on, tared 3-D forces and joints
+   (target >= 10 each), and how old the camera previews are when the page shows them while
+   jogging (target <= 0.3 s).
 
 Also, for the reader: the command -> rods path without the browser (a loopback WebSocket
 client of the proxy). The rods follow the servos' *measured* joints, so every figure
@@ -352,33 +353,45 @@ def _tablet_measurements(page, url: str, port: int) -> dict[str, Any]:
     ok = [x for x in force_s if x is not None]
     out["button_to_result"] = {"set_reference_s": ref_s, "force_s": force_s,
                                "force": summary(ok) if ok else None}
-    # tracking from the page: tared 3-D force estimates at camera rate
+    # tracking from the page: tared 3-D force estimates at camera rate, then joints
     page.locator("#track").check()
-    n0 = page.evaluate("window.__watch.force.length")
+    out["tracking_from_the_page"] = _track_from_the_page(page, port, "#btn-est-force", "force", window_ms=6000)
+    out["tracking_from_the_page"]["kind"] = "force, tared, 3-D"
+    _request(port, "PUT", "/api/simulation/load", {"force_n": [0.0, 0.0, 0.0]})
+    time.sleep(0.3)
+    out["tracking_joints_from_the_page"] = _track_from_the_page(page, port, "#btn-est-joints", "joints", window_ms=4000)
+    out["tracking_joints_from_the_page"]["kind"] = "joints"
+    page.locator("#track").uncheck()
+    return out
+
+
+def _track_from_the_page(page, port: int, button: str, kind: str, *, window_ms: int) -> dict[str, Any]:
+    """With "track" checked: tap ``button``, let the run start and its pipeline fill (2 s), then
+    count the estimates of ``kind`` the page renders over ``window_ms``; the run is cancelled after."""
+    n0 = page.evaluate(f"window.__watch.{kind}.length")
     t0 = page.evaluate("performance.now()")
-    page.locator("#btn-est-force").tap()
-    page.wait_for_timeout(2000)  # the run starts, the pipeline fills
+    page.locator(button).tap()
+    page.wait_for_timeout(2000)
     view = page.frame(url=lambda u: "/viser" in u)
     drawn = "window.__trirodProbe.drawn"
-    n1, t1, d1 = page.evaluate("window.__watch.force.length"), page.evaluate("performance.now()"), view.evaluate(drawn)
+    n1, t1, d1 = page.evaluate(f"window.__watch.{kind}.length"), page.evaluate("performance.now()"), view.evaluate(drawn)
     cpu0 = _chromium_cpu()
-    page.wait_for_timeout(6000)
+    page.wait_for_timeout(window_ms)
     cpu1 = _chromium_cpu()
-    n2, t2, d2 = page.evaluate("window.__watch.force.length"), page.evaluate("performance.now()"), view.evaluate(drawn)
-    state = _request(port, "GET", "/api/state")[1]
-    run = state["active_run"]
+    n2, t2, d2 = page.evaluate(f"window.__watch.{kind}.length"), page.evaluate("performance.now()"), view.evaluate(drawn)
+    run = _request(port, "GET", "/api/state")[1]["active_run"]
     if run is not None:
         _request(port, "DELETE", f"/api/estimations/{run['id']}")
-    page.locator("#track").uncheck()
-    out["tracking_from_the_page"] = {
+        deadline = time.monotonic() + 10.0
+        while _request(port, "GET", "/api/state")[1]["active_run"] is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
+    return {
         "estimates_per_s": (n2 - n1) / ((t2 - t1) / 1000.0),
         "server_rate_hz": None if run is None else run["rate_hz"], "estimates": n2 - n0,
-        "kind": "force, tared, 3-D", "since_tap_s": (t2 - t0) / 1000.0,
+        "since_tap_s": (t2 - t0) / 1000.0,
         "view_drawn_frames_per_s": (d2 - d1) / ((t2 - t1) / 1000.0),
         "chromium_cores": None if cpu0 is None else (cpu1[0] - cpu0[0]) / (cpu1[1] - cpu0[1]),
     }
-    _request(port, "PUT", "/api/simulation/load", {"force_n": [0.0, 0.0, 0.0]})
-    return out
 
 
 # --- GET /api/state under load ------------------------------------------------------------
@@ -540,6 +553,9 @@ def run(args) -> dict[str, Any]:
     trk = result.get("tracking_from_the_page")
     if trk:
         ok["tracking_rate"] = trk["estimates_per_s"] >= TARGETS["tracking_estimates_per_s"]
+    trj = result.get("tracking_joints_from_the_page")
+    if trj:
+        ok["tracking_joints_rate"] = trj["estimates_per_s"] >= TARGETS["tracking_estimates_per_s"]
     age = result.get("preview_age_while_jogging")
     if age:
         ok["preview_age"] = age["p95_s"] <= TARGETS["preview_age_p95_s"]
