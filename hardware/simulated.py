@@ -185,8 +185,8 @@ def make_simulated_robot(config: Any = None, *, transport: str = "inprocess", ca
 
     - ``config``: the nominal robot configuration (default ``model.DEFAULT_CONFIG``).
     - ``transport``: ``"inprocess"`` (default), ``"pty"`` or ``"tcp"`` (simulator process).
-    - ``cameras``: synthetic cameras rendering the twin (each grab renders both views,
-      about a second at 2560 x 1920).
+    - ``cameras``: synthetic cameras rendering the twin (each grab renders both views at
+      2560 x 1920: about 25 ms, 7 ms while the robot stands still, :meth:`SimulatedWorld.render`).
     - ``load``: ``"model"`` (twin's rods), None (no load), or a callable ``q -> torques``
       (in-process only).
     - ``safe_region``: ``"model"`` (stress below yield / safety factor, and stable), None,
