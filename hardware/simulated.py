@@ -69,8 +69,8 @@ class SimulatedWorld:
 
         While the true state stands still (the servos holding, the load unchanged) the
         scene's mean images are kept and each frame draws only its sensor noise: the same
-        images as casting the scene again (:func:`model.imaging.twin.expose_expected`), at a
-        quarter of the cost."""
+        images as casting the scene again (:func:`model.imaging.twin.expose_expected`), for about
+        a third of the work."""
         from model.imaging.twin import expose_expected, twin_expected_images, twin_images
 
         with self._lock:

@@ -20,7 +20,7 @@ def robot():
     r.close()
 
 
-def test_frames_of_a_still_robot_are_the_cast_images_for_a_quarter_of_the_work(robot, monkeypatch):
+def test_frames_of_a_still_robot_are_the_cast_images_from_kept_means(robot, monkeypatch):
     world = robot.simulator
     twin = world.twin
     computed = []
