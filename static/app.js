@@ -380,7 +380,10 @@ function startCameras(list) {
     if (m.error) { cap.el.textContent = `${cap.cam.name}: ${m.error}`; return; }
     previewAges.push(m.age); if (previewAges.length > 500) previewAges.shift();
     cap.canvas.dataset.seq = m.seq;
-    cap.el.textContent = `${cap.cam.name} (${cap.cam.width} x ${cap.cam.height}), ${Math.max(0, 1000 * m.age).toFixed(0)} ms old`;
+    // when it was taken and how late it came on screen. A still scene makes no new previews: a
+    // page opened on one shows the last, taken long before, and that delay says nothing of lag.
+    const late = m.age <= 2 ? `, on screen ${Math.max(0, 1000 * m.age).toFixed(0)} ms later` : "";
+    cap.el.textContent = `${cap.cam.name} (${cap.cam.width} x ${cap.cam.height}), taken ${clock(m.taken)}${late}`;
   };
   $("overlay").addEventListener("change", () => worker.postMessage({ type: "overlay", overlay: $("overlay").checked }));
   worker.postMessage({ type: "overlay", overlay: $("overlay").checked });

@@ -31,7 +31,7 @@ async function fetchPreview(cam) {
       cam.ctx.drawImage(bitmap, 0, 0);
       bitmap.close();
       cam.seq = seq; cam.overlay = asked;
-      postMessage({ index: cam.index, seq, age: Date.now() / 1000 - taken, width: cam.canvas.width });
+      postMessage({ index: cam.index, seq, taken, age: Date.now() / 1000 - taken, width: cam.canvas.width });
     } else if (r.status !== 304) {
       postMessage({ index: cam.index, error: `HTTP ${r.status}` });
     }

@@ -145,7 +145,7 @@ def test_the_page_and_the_scene_on_a_tablet(context, live, viewport):
         shot = cv2.imdecode(np.frombuffer(page.locator("#cams canvas").nth(k).screenshot(), np.uint8),
                             cv2.IMREAD_GRAYSCALE)
         assert shot.std() > 5, k
-    assert " ms old" in page.locator("#cams figcaption").first.inner_text()
+    assert "taken " in page.locator("#cams figcaption").first.inner_text()
     # the 3-D view's own panel holds view options only: no joint sliders, no buttons that act
     frame = page.frame_locator("#viser")
     assert frame.locator("[role=slider]").count() == 0
@@ -178,6 +178,7 @@ def test_previews_are_fetched_when_new_not_polled_and_follow_a_move(context, liv
     wait_for(lambda: all(a != b for a, b in zip(page.evaluate(seqs), shown)), 5, what="new previews on both panels")
     ages = page.evaluate(f"window.__previewAges.slice({ages_before})")
     assert ages and max(ages) < 0.5, ages  # shown within half a second of being taken
+    assert " ms later" in page.locator("#cams figcaption").first.inner_text()  # and the caption says so
     page.close()
 
 
