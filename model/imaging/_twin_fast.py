@@ -31,6 +31,9 @@ compositing, shading, vignetting, blur, noise law and quantisation, with less wo
   image on any number of threads) through a 65536-entry table of the normal law (the
   conditional means of its equal-probability bins, scaled to unit variance: steps of 4e-5
   sigma near the centre, tails to 4.5 sigma).
+- **a scene that stands still**: :func:`expose_mean` runs that noise and 8-bit pass alone
+  over a mean image formed before (``form_image`` into ``out_f32``), with the same deviates
+  for the same key: the same image, without casting, blurring or compositing again.
 
 Hand-written Numba kernels: OpenCV has no depth-ordered anti-aliased ray casting of 3-D
 primitives, nor a blur restricted to a sparse set of tiles fused with noise and
