@@ -228,7 +228,7 @@ function render(s) {
   const lost = !s.robot.connected;
   setText($("pill-mode"), stopped ? "STOPPED" : lost ? "bus lost" : (s.joints.moving ? "moving" : "ready"));
   setProp($("pill-mode"), "className", "pill " + (stopped || lost ? "bad" : "ok"));
-  setProp($("pill-mode"), "title", stopped ? `${s.stop.reason} (${s.stop.source})` : s.robot.fault);
+  setProp($("pill-mode"), "title", stopped ? `${s.stop.reason} (${s.stop.source})` : (s.robot.fault || ""));
   setProp($("btn-release"), "hidden", !stopped);
   const stress = s.model.max_stress_pa === null ? "" : ` ${(s.model.max_stress_pa / 1e9).toFixed(2)} GPa`;
   setText($("pill-safe"), (s.model.safe ? "safe" : "NOT SAFE") + stress);
