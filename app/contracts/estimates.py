@@ -145,7 +145,8 @@ class Estimate(Public):
     search: SearchInfo | None = None
     """Joints: the global stage, when it was tried."""
     tracking: str | None = None
-    """A tracked frame: joints, where its fit started ('predicted', 'last', 'hint' or 'global');
+    """A tracked frame: joints, where its fit started ('measured': the servos' joints at the
+    capture plus the last offset of vision from them, 'predicted', 'last', 'hint' or 'global');
     a tared force, what estimated it ('photometric': refined from the last estimate alone;
     'full': every stage and check)."""
 

@@ -42,6 +42,8 @@ class EstimateRequest:
     captured_at: float
     model_uncertainty: Any = None
     """What the model calibration in use left of the model's errors (None: the design spread)."""
+    q_measured: np.ndarray | None = None
+    """The joints the servos read while the images were taken [rad] (a tracked frame's start)."""
 
     def estimator_options(self) -> Any:
         """The method's options: geom-lm's model covariance from the calibration in use."""
@@ -95,7 +97,7 @@ def _joints(request: EstimateRequest, report, cancelled, session, context) -> Es
             tracker = session["tracker"] = estimation.JointTracker(
                 list(request.cameras), request.config, q0=request.q_hint, method=request.method,
                 options=request.estimator_options())
-        est = tracker.update(request.images, progress=report, should_stop=cancelled)
+        est = tracker.update(request.images, measured=request.q_measured, progress=report, should_stop=cancelled)
     else:
         est = estimation.estimate_joints(request.images, request.cameras, request.config, q0=request.q_hint,
                                          method=request.method, options=request.estimator_options(),

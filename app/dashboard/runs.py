@@ -450,7 +450,8 @@ class RunService:
                 self._set_active(job, force=False)
 
         request = estimators.EstimateRequest(run.kind, run.method, opts, capture.images, setup.cameras, setup.config,
-                                             hint, ref, run.id, capture.time, setup.model_uncertainty)
+                                             hint, ref, run.id, capture.time, setup.model_uncertainty,
+                                             q_measured=np.asarray(q_at, dtype=float))
         try:
             outcome = self._estimator(request, progress, job.cancel.is_set, session)
         except estimators.Cancelled:

@@ -211,8 +211,9 @@ class JointTracker:
     With ``recover`` (default), when a frame fits neither from the prediction nor from the
     last estimate, and on every frame after an unreliable one (the robot was lost: a jump,
     an occlusion, a frame without the robot; the last state is stale), the global stage
-    searches the whole box. ``est.details["tracking"]`` says which start gave the estimate
-    ("predicted", "last", "hint", "global"); ``lost`` counts the unreliable frames since the
+    searches the whole box. Frames passed with the servos' ``measured`` joints start first from
+    those plus the last offset between vision and the servos. ``est.details["tracking"]`` says
+    which start gave the estimate ("measured", "predicted", "last", "hint", "global"); ``lost`` counts the unreliable frames since the
     last reliable one, ``recoveries`` the reliable global estimates after a lost frame.
     """
 
@@ -239,10 +240,23 @@ class JointTracker:
         """Consecutive unreliable frames (0 while tracking)."""
         self.recoveries = 0
         """Reliable estimates found by the global stage after the robot was lost."""
+        self._servo_offset: np.ndarray | None = None
+        """Vision's joints minus the servos' at the last reliable frame that had both [rad]."""
 
-    def update(self, images, *, progress=None, should_stop=None) -> JointEstimate:
-        """Estimate the joints in a new frame; the state advances only on a reliable estimate."""
+    def update(self, images, *, measured=None, progress=None, should_stop=None) -> JointEstimate:
+        """Estimate the joints in a new frame; the state advances only on a reliable estimate.
+
+        ``measured``: the joints the servos read when this frame was taken [rad] (their
+        encoders). The frame then starts from them plus the offset between vision and the
+        servos at the last reliable frame that had them: the encoders say how far the joints
+        moved since, vision where they are (a moving robot's frames start within a tick or two
+        of their fit, where a constant-velocity prediction lags behind a changing speed)."""
         obs = _observation(images, self.cameras)
+        box = estimation_config(self.config)
+        if measured is not None:  # a reading may sit a tick outside the joint box: only finite
+            measured = np.asarray(measured, dtype=float)
+            if measured.shape != (3,) or not np.all(np.isfinite(measured)):
+                raise InvalidRequest(f"measured: expected 3 finite joint angles [rad], got {measured!r}")
         local = replace(self.search, fallback=False)
         initial = self.last.equilibrium if self.last is not None else None
         tol = self.last.details.get("tolerance") if (self.last is not None and self.method == "geom-lm") else None
@@ -250,8 +264,9 @@ class JointTracker:
                   tolerance=tol, search=local)
         starts = []
         if self.q is not None and (self.lost == 0 or not self.recover):
+            if measured is not None and self._servo_offset is not None:  # the encoders' motion
+                starts.append(("measured", np.clip(measured + self._servo_offset, box.joint_min, box.joint_max)))
             if self.predict and self.velocity is not None:  # constant-velocity prediction
-                box = estimation_config(self.config)
                 starts.append(("predicted", np.clip(self.q + self.velocity, box.joint_min, box.joint_max)))
             starts.append(("last" if self.last is not None else "hint", self.q))
         est, how = None, None
@@ -267,12 +282,13 @@ class JointTracker:
                 self.recoveries += 1
         est = replace(est, details={**est.details, "tracking": how})
         if est.reliable:
-            box = estimation_config(self.config)
             q = np.clip(est.q, box.joint_min, box.joint_max)
             self.velocity = q - self.q if (self.last is not None and how != "global") else None
             self.q = q
             self.last = est
             self.lost = 0
+            if measured is not None:
+                self._servo_offset = q - measured
         else:
             self.velocity = None
             self.lost += 1

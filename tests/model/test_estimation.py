@@ -205,6 +205,36 @@ def test_the_tracker_follows_a_trajectory(nominal):
     assert tracker.frames == 3 and tracker.velocity is not None
 
 
+def test_a_tracker_given_the_servos_joints_starts_from_them_plus_the_last_offset(nominal):
+    """The servos' readings (whole ticks, off by their zero offsets) tell how far the joints
+    moved: each frame after the first starts from them plus the offset vision found, and fits
+    to the same joints as from a constant-velocity prediction, with fewer solves when the
+    speed changes (an accelerating move)."""
+    twin = nominal[0]
+    tick = 2.0 * np.pi / 4096
+    zero_offset = np.radians([0.3, -0.2, 0.25])
+    q_final = np.radians([36.0, 12.0, 24.0])
+    path = [q_final * (k / 6) ** 2 for k in range(1, 7)]
+    frames = [twin_images(twin, q, rng=60 + k) for k, q in enumerate(path)]
+    by = {}
+    for use in (False, True):
+        tracker = JointTracker(twin.nominal_cameras, DEFAULT_CONFIG, q0=np.zeros(3))
+        out = []
+        for q, images in zip(path, frames):
+            reading = np.round((q + zero_offset) / tick) * tick if use else None
+            est = tracker.update(images, measured=reading)
+            assert est.reliable, est.message
+            assert np.max(np.abs(np.degrees(est.q - q))) < 0.4
+            out.append(est)
+        by[use] = out
+    assert [e.details["tracking"] for e in by[True][1:]] == ["measured"] * (len(path) - 1)
+    for a, b in zip(by[True], by[False]):
+        assert np.max(np.abs(np.degrees(a.q - b.q))) < 0.02
+    assert sum(e.n_solves for e in by[True][1:]) < sum(e.n_solves for e in by[False][1:])
+    with pytest.raises(InvalidRequest, match="measured"):
+        JointTracker(twin.nominal_cameras, DEFAULT_CONFIG, q0=np.zeros(3)).update(frames[0], measured=[0.0, np.nan, 0.0])
+
+
 def test_the_force_tracker_refines_from_the_last_estimate_as_the_full_estimate_would(nominal, reference):
     """Tracked frames (the photometric refinement alone, from the last estimate) give the full
     estimate's force and covariance, through a load change; every ``full_every`` frames and

@@ -286,12 +286,14 @@ def test_a_reference_taken_with_a_load_hanging_warns(home):
     assert "0.300 N" in home.get("/api/state").json()["reference"]["load_warning"]
 
 
-def test_a_tracking_run_can_be_cancelled(home):
+def test_a_tracking_run_starts_each_frame_from_the_servos_and_can_be_cancelled(home):
     r = home.post("/api/estimations", json={"kind": "joints", "options": {"track": True}})
     assert r.status_code == 201, r.text
     run_id = r.json()["id"]
-    wait_for(lambda: (a := home.get("/api/state").json()["active_run"]) and a["iterations"] >= 1 and a, 30,
-             what="a first tracked estimate")
+    wait_for(lambda: (a := home.get("/api/state").json()["active_run"]) and a["iterations"] >= 3 and a, 30,
+             what="three tracked estimates")
+    est = home.get("/api/state").json()["estimates"]["joints"]
+    assert est["reliable"] and est["tracking"] == "measured", est  # the servos' joints at the capture, and the offset
     r = home.delete(f"/api/estimations/{run_id}")
     assert r.status_code == 200
     run = wait_run(home, run_id, 60)
