@@ -213,8 +213,9 @@ class JointTracker:
     an occlusion, a frame without the robot; the last state is stale), the global stage
     searches the whole box. Frames passed with the servos' ``measured`` joints start first from
     those plus the last offset between vision and the servos. ``est.details["tracking"]`` says
-    which start gave the estimate ("measured", "predicted", "last", "hint", "global"); ``lost`` counts the unreliable frames since the
-    last reliable one, ``recoveries`` the reliable global estimates after a lost frame.
+    which start gave the estimate ("measured", "predicted", "last", "hint", "global");
+    ``lost`` counts the unreliable frames since the last reliable one, ``recoveries`` the
+    reliable global estimates after a lost frame.
     """
 
     def __init__(self, cameras: Sequence[Camera], config: RobotConfig, *, q0=None,

@@ -787,11 +787,16 @@ def render_image(
                               reference=True)
         return expose(rad, camera, optics, rng, vignette=vignette)
     g, v, bv = _camera_maps(camera, optics, grid, vignette, blurred_vignette)
-    key = np.uint64(rng.integers(0, 2**64, dtype=np.uint64)) if rng is not None else np.uint64(0)
+    key = _noise_key(rng)
     out = np.empty((camera.height, camera.width), np.uint8)
     _form_fast(camera, scene, optics, g, v, bv, materials, background, key, rng is not None, out,
                np.empty((0, 0), np.float32), static=static, parallel=parallel)
     return out
+
+
+def _noise_key(rng: np.random.Generator | None) -> np.uint64:
+    """The 64-bit key of one image's noise deviates, drawn from ``rng`` (0 without noise)."""
+    return np.uint64(rng.integers(0, 2**64, dtype=np.uint64)) if rng is not None else np.uint64(0)
 
 
 def vignetting_map(camera: Camera, strength: float) -> np.ndarray:
@@ -864,11 +869,10 @@ def twin_images(
     ``parallel``: each image split over Numba's threads (see :func:`expected_image`).
     """
     eq = equilibrium if equilibrium is not None else twin_equilibrium(twin, q, force, moment)
-    if not isinstance(rng, np.random.Generator) and rng is not None:
-        rng = np.random.default_rng(rng)
+    rng = _generator(rng)
     scene = scene_from_equilibrium(eq)
     materials = dict(twin.materials) or None
-    if reference or any(o.defocus_px > 0 for o in twin.optics):
+    if reference or not _fast_path_applies(twin):
         # the slow, first implementation: the fast path has no defocus pillbox (the "matte"
         # formation only, a benchmark of robustness, not of speed)
         return [
@@ -876,14 +880,29 @@ def twin_images(
                                    reference=True), cam, opt, rng, vignette=v)
             for cam, opt, g, v in zip(twin.cameras, twin.optics, twin.ray_grids, twin.vignettes)
         ]
-    n = len(twin.cameras)
-    blurred = twin.blurred_vignettes or (None,) * n
-    layers = twin.static_layers or (None,) * n
     return [
         render_image(cam, scene, opt, rng, grid=g, vignette=v, blurred_vignette=bv, static=st, materials=materials,
                      background=opt.background, parallel=parallel)
-        for cam, opt, g, v, bv, st in zip(twin.cameras, twin.optics, twin.ray_grids, twin.vignettes, blurred, layers)
+        for cam, opt, g, v, bv, st in _camera_inputs(twin)
     ]
+
+
+def _generator(rng: np.random.Generator | int | None) -> np.random.Generator | None:
+    """A Generator from a Generator, a seed or None (noiseless)."""
+    return rng if rng is None or isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def _fast_path_applies(twin: Twin) -> bool:
+    """The fast path forms this twin's images (it has no defocus pillbox)."""
+    return not any(o.defocus_px > 0 for o in twin.optics)
+
+
+def _camera_inputs(twin: Twin):
+    """Per camera (camera, optics, ray grid, vignette, blurred vignette, static layer), in order."""
+    n = len(twin.cameras)
+    blurred = twin.blurred_vignettes or (None,) * n
+    layers = twin.static_layers or (None,) * n
+    return zip(twin.cameras, twin.optics, twin.ray_grids, twin.vignettes, blurred, layers)
 
 
 def twin_expected_images(
@@ -899,16 +918,13 @@ def twin_expected_images(
     A scene that stands still (the robot holding its joints and load) need not be cast again
     for each frame: only its sensor noise changes. None when the fast path does not apply
     (a twin with defocus, :func:`twin_images`' slow path)."""
-    if any(o.defocus_px > 0 for o in twin.optics):
+    if not _fast_path_applies(twin):
         return None
     eq = equilibrium if equilibrium is not None else twin_equilibrium(twin, q, force, moment)
     scene = scene_from_equilibrium(eq)
     materials = dict(twin.materials) or None
-    n = len(twin.cameras)
-    blurred = twin.blurred_vignettes or (None,) * n
-    layers = twin.static_layers or (None,) * n
     means = []
-    for cam, opt, g, v, bv, st in zip(twin.cameras, twin.optics, twin.ray_grids, twin.vignettes, blurred, layers):
+    for cam, opt, g, v, bv, st in _camera_inputs(twin):
         mean = expected_image(cam, scene, opt, grid=g, vignette=v, blurred_vignette=bv, static=st,
                               materials=materials, background=opt.background)
         mean.flags.writeable = False
@@ -923,14 +939,13 @@ def expose_expected(twin: Twin, means: Sequence[np.ndarray], rng: np.random.Gene
     (``rng`` None: noiseless)."""
     if len(means) != len(twin.cameras):
         raise InvalidRequest(f"means: expected {len(twin.cameras)} images (one per camera), got {len(means)}")
-    if not isinstance(rng, np.random.Generator) and rng is not None:
-        rng = np.random.default_rng(rng)
+    rng = _generator(rng)
     out = []
     for mean, cam, opt in zip(means, twin.cameras, twin.optics):
         if mean.shape != (cam.height, cam.width) or mean.dtype != np.float32 or not mean.flags.c_contiguous:
             raise InvalidRequest(f"means: expected C-contiguous float32 images ({cam.height}, {cam.width}), "
                                  f"got {mean.dtype} {mean.shape}")
-        key = np.uint64(rng.integers(0, 2**64, dtype=np.uint64)) if rng is not None else np.uint64(0)
+        key = _noise_key(rng)
         image = np.empty((cam.height, cam.width), np.uint8)
         fast.expose_mean(mean, float(opt.full_well), float(opt.read_noise), float(opt.black_level), rng is not None,
                          key, fast.NORMAL_TABLE, image)
