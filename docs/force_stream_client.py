@@ -22,15 +22,6 @@ import json
 import statistics
 import sys
 import time
-from urllib.parse import urlencode, urlsplit, urlunsplit
-
-
-def _with_token(url: str, token: str | None) -> str:
-    if not token:
-        return url
-    parts = urlsplit(url)
-    query = (parts.query + "&" if parts.query else "") + urlencode({"token": token})
-    return urlunsplit(parts._replace(query=query))
 
 
 def _pct(xs: list[float], p: float) -> float:
@@ -48,7 +39,7 @@ def _fmt(band: dict | None) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("url", nargs="?", default="ws://127.0.0.1:8080/api/force/ws", help="stream URL")
-    p.add_argument("--token", help="access token (needed off loopback); sent as ?token= and as a Bearer header")
+    p.add_argument("--token", help="access token (needed off loopback); sent as an Authorization: Bearer header")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
     p.add_argument("--clock", choices=("wall", "monotonic"), default="wall",
                    help="latency against wall_time (default) or against t (same machine only)")
@@ -71,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     t_stop = time.monotonic() + args.duration if args.duration > 0 else float("inf")
     rc = 0
     try:
-        with connect(_with_token(args.url, args.token), additional_headers=headers, open_timeout=5,
+        with connect(args.url, additional_headers=headers, open_timeout=5,
                      max_size=2**20, compression=None) as ws:
             t_print = time.monotonic()
             while time.monotonic() < t_stop:

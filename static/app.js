@@ -195,7 +195,10 @@ $("btn-est-force").addEventListener("click", () => startRun("force"));
 $("btn-cancel").addEventListener("click", () => {
   if (state && state.active_run) api("DELETE", "/api/estimations/" + state.active_run.id).catch((e) => { $("run-msg").textContent = e.message; });
 });
-$("token").addEventListener("change", () => setToken($("token").value));
+$("token").addEventListener("change", () => {
+  setToken($("token").value.trim());
+  if (health && health.read_requires_token) location.reload();  // the streams start with the token
+});
 $("btn-sim").addEventListener("click", () => {
   const fz = parseFloat($("sim-fz").value);
   api("PUT", "/api/simulation/load", { force_n: [0, 0, fz] })
@@ -331,8 +334,8 @@ function drawPlot() {
 $("plot-source").addEventListener("change", drawPlot);
 function connectForceStream() {  // vision, currents and their fusion (the haptic master's stream, decimated)
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const q = token() ? `&token=${encodeURIComponent(token())}` : "";
-  const ws = new WebSocket(`${proto}//${location.host}/api/force/ws?rate_hz=10${q}`);
+  // the token, when one is needed, travels in the page's cookie (never in a URL)
+  const ws = new WebSocket(`${proto}//${location.host}/api/force/ws?rate_hz=10`);
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
     const t = m.wall_time || Date.now() / 1000;
@@ -406,7 +409,15 @@ async function main() {
   if (health.auth_required) {
     $("token-box").hidden = false;
     $("token").value = token();
-    if (token()) setToken(token());  // the cookie lets the 3-D view's WebSocket in
+    if (token()) setToken(token());  // the cookie lets the streams and the 3-D view's WebSocket in
+  }
+  if (health.read_requires_token) {  // nothing can be read before the token is right
+    try { await api("GET", "/api/state"); } catch (e) {
+      $("pill-mode").textContent = token() ? "wrong token: enter the server's token" : "enter the server's token";
+      $("pill-mode").className = "pill warn";
+      $("token").focus();
+      return;
+    }
   }
   await loadHistory();
   connectStream();

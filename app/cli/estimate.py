@@ -25,6 +25,7 @@ from app.contracts.estimates import Estimate
 from .images import read_images
 from model import load_config
 from model.imaging.camera import load_cameras
+from model.imaging.views import check_cameras_see_robot
 from model.errors import InvalidRequest
 from model.estimation import DEFAULT_METHOD, METHODS, GeomOptions, estimate_force, estimate_joints, uncertainty_from_dict
 
@@ -68,6 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _setup(args):
     cams = load_cameras(args.calib)
     config = load_config(args.config)
+    check_cameras_see_robot(cams, config)
     images = read_images(args.images)
     if len(images) != len(cams):
         raise InvalidRequest(f"--images: {len(images)} given, the calibration has {len(cams)} cameras")

@@ -24,6 +24,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=None, help=f"port (default {DEFAULT_PORT})")
     p.add_argument("--data-dir", type=Path, default=None, help="run store and saved calibration (default: $TRIROD_DATA_DIR or ~/.local/share/trirod)")
     p.add_argument("--token", default=None, help="token for requests that move the robot or change state (or $TRIROD_TOKEN)")
+    p.add_argument("--allowed-host", action="append", default=None, metavar="NAME",
+                   help="a host name the server answers to besides its own names (repeatable; e.g. a lab DNS "
+                        "name or a reverse proxy's): any other Host is refused against DNS rebinding")
+    p.add_argument("--allow-anonymous-read", action="store_true", default=None,
+                   help="with a token: let viewers without it read the state, cameras and 3-D view "
+                        "(default: reads need the token too)")
     p.add_argument("--cors-origin", action="append", default=None, metavar="ORIGIN", help="allow this origin by CORS (repeatable; default: CORS off)")
     p.add_argument("--serial-port", default=None, help="servo bus of a real robot (e.g. /dev/ttyUSB0); default: simulated")
     p.add_argument("--camera", action="append", default=None, metavar="DEVICE", help="a real camera (repeatable, calibration order)")
@@ -46,6 +52,8 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         data_dir=args.data_dir,
         token=args.token,
         cors_origins=tuple(args.cors_origin) if args.cors_origin else None,
+        allowed_hosts=tuple(args.allowed_host) if args.allowed_host else None,
+        anonymous_read=args.allow_anonymous_read,
         serial_port=args.serial_port,
         camera_devices=tuple(args.camera) if args.camera else None,
         calibration_file=args.calibration,
@@ -74,7 +82,9 @@ def _run(args: argparse.Namespace) -> int:
     print(f"trirod serve: {'simulated robot' if settings.simulated else 'robot on ' + str(settings.serial_port)}", flush=True)
     print(f"trirod serve: dashboard http://{shown}:{settings.port}  (API docs /docs, 3-D view /viser/)", flush=True)
     if not is_loopback(settings.host):
-        print("trirod serve: not on loopback: state-changing requests need the token", flush=True)
+        reads = "state-changing requests need the token" if settings.anonymous_read else \
+            "every request but the page and /api/health needs the token"
+        print(f"trirod serve: not on loopback: {reads}", flush=True)
     app = create_app(settings, setup=setup)
     uvicorn.run(
         app,

@@ -161,7 +161,11 @@ class HealthPublic(Public):
     cameras: str
     estimators: str
     auth_required: bool
-    data_dir: str
+    """State-changing requests need the token."""
+    read_requires_token: bool
+    """Reads (state, streams, cameras, 3-D view) need the token too."""
+    data_dir: str | None
+    """The server's data directory; null for a caller without the token when one is needed."""
     view: str
     """The 3-D view: 'at /viser/' or why not."""
 

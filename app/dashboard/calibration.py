@@ -17,6 +17,7 @@ from model import RobotConfig, save_config
 from model.errors import ConfigError
 from model.estimation.uncertainty import uncertainty_to_dict
 from model.imaging.camera import cameras_from_dict, cameras_to_dict
+from model.imaging.views import check_cameras_see_robot
 
 from .hub import Hub
 from .motion import Refused
@@ -59,14 +60,24 @@ class CalibrationService:
         """The saved model calibration's uncertainty (removed when the cameras are calibrated again)."""
         self._lock = threading.Lock()
 
-    def set_cameras(self, data: dict) -> SetupPart:
-        """Validate ``{"cameras": [...]}`` (design.md section 5) against the live cameras, save it
-        atomically in the data directory, use it from now on. :class:`Refused` changes nothing."""
+    def _checked(self, data: dict, config: RobotConfig | None = None) -> list:
+        """The cameras of ``data``, checked against the live cameras and against the robot
+        (``config``, default the one in use): every camera must see it. :class:`Refused`."""
         check_against_cameras(data["cameras"], self.previews.count, self.previews.frame_size)
         try:
             cams = cameras_from_dict(data)
         except ConfigError as exc:
             raise Refused(str(exc), kind="invalid") from None
+        try:
+            check_cameras_see_robot(cams, config if config is not None else self.hub.setup.config)
+        except ConfigError as exc:
+            raise Refused(str(exc)) from None
+        return cams
+
+    def set_cameras(self, data: dict) -> SetupPart:
+        """Validate ``{"cameras": [...]}`` (design.md section 5) against the live cameras, save it
+        atomically in the data directory, use it from now on. :class:`Refused` changes nothing."""
+        cams = self._checked(data)
         with self._lock:
             self.saved_path.parent.mkdir(parents=True, exist_ok=True)
             tmp = self.saved_path.with_suffix(".json.tmp")
@@ -91,11 +102,7 @@ class CalibrationService:
         saved beside the configuration; None removes it); the files are written atomically.
         The caller has given the configuration to the motion service first. :class:`Refused`
         changes nothing."""
-        check_against_cameras(data["cameras"], self.previews.count, self.previews.frame_size)
-        try:
-            cams = cameras_from_dict(data)
-        except ConfigError as exc:
-            raise Refused(str(exc), kind="invalid") from None
+        cams = self._checked(data, config)
         config_path = Path(config_path)
         with self._lock:
             config_path.parent.mkdir(parents=True, exist_ok=True)

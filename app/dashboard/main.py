@@ -25,7 +25,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.errors import InvalidRequest, TriRodError
 
+from app.version import package_version
+
 from . import viser_proxy
+from .access import SAFE_METHODS, AccessGuard, AccessRule
 from .api.routes import calibration, cameras, estimations, force, health, joints, platform, simulation, state, stop
 from .api.routes import camera_calibration, model_calibration
 from .calibration import CalibrationService
@@ -132,11 +135,12 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     # lab tablet may have no internet access, and FastAPI's default loads it from a CDN
     app = FastAPIOffline(
         title="TriRod dashboard API",
-        version="0.2.0",
+        version=package_version(),
         summary="Joints, state, estimations, cameras and calibration of a TriRod (SI units).",
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.access = access = AccessRule.from_settings(settings)
     app.state.viser_port = None
     app.state.started = False
     if settings.cors_origins:
@@ -147,6 +151,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             allow_headers=["Authorization", "Content-Type"],
         )
     app.add_middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)
+    app.add_middleware(AccessGuard, rule=access)  # outermost: nothing runs for a refused request
     _publish_what_is_enforced(app, settings)
     _install_error_handlers(app)
     for module in (health, state, joints, platform, estimations, cameras, calibration, stop, simulation, force):
@@ -201,21 +206,32 @@ def _install_error_handlers(app: FastAPI) -> None:
 
 
 def _publish_what_is_enforced(app: FastAPI, settings: Settings) -> None:
-    """The OpenAPI names the bearer token only when this server checks one (on loopback without
-    a token nothing is checked, and the schema must not say otherwise)."""
+    """The OpenAPI names the bearer token exactly where the access guard checks it: on
+    loopback without a token nowhere; with a token on every state-changing operation, and on
+    the reads too unless anonymous reads are allowed."""
     build = app.openapi
+    rule: AccessRule = app.state.access
 
     def openapi() -> dict:
         if app.openapi_schema is not None:
             return app.openapi_schema
         spec = build()
-        if not settings.auth_required:
-            for ops in spec.get("paths", {}).values():
-                for op in ops.values():
+        schemes = spec.setdefault("components", {}).setdefault("securitySchemes", {})
+        for path, ops in spec.get("paths", {}).items():
+            for method, op in ops.items():
+                responses = op.setdefault("responses", {})
+                if rule.needs_token(path, changes_state=method.upper() not in SAFE_METHODS):
+                    op["security"] = [{"HTTPBearer": []}]
+                    responses.setdefault("401", {"description": "the token is missing or wrong",
+                                                 "content": {"application/json": {
+                                                     "schema": {"$ref": "#/components/schemas/ErrorPublic"}}}})
+                else:
                     op.pop("security", None)
-                    responses = op.get("responses", {})
                     responses.pop("401", None)
-            spec.get("components", {}).pop("securitySchemes", None)
+        if not settings.auth_required:
+            schemes.pop("HTTPBearer", None)
+        if not schemes:
+            spec["components"].pop("securitySchemes", None)
         app.openapi_schema = spec
         return spec
 

@@ -54,6 +54,12 @@ class Settings:
     """Bearer token for requests that move the robot or change state (required off loopback)."""
     cors_origins: tuple[str, ...] = ()
     """Origins allowed by CORS; empty: CORS middleware not installed."""
+    allowed_hosts: tuple[str, ...] = ()
+    """Host names the server answers to besides its loopback names and bound address (a DNS
+    name of the lab's, a reverse proxy's); any other ``Host`` is refused (DNS rebinding)."""
+    anonymous_read: bool = False
+    """With a token: let requests without it read the state, streams, cameras and 3-D view
+    (viewers); without this, reads need the token too."""
 
     # --- the setup -------------------------------------------------------------------
     serial_port: str | None = None
@@ -104,6 +110,9 @@ class Settings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a positive number, got {v!r}")
+        for h in self.allowed_hosts:
+            if not h or any(c in h for c in "/@ ") or h.startswith("*"):
+                raise ValueError(f"allowed_hosts: {h!r} is not a host name (a name or address, no port, no wildcard)")
         object.__setattr__(self, "data_dir", Path(self.data_dir))
 
     @property
@@ -115,6 +124,11 @@ class Settings:
     def auth_required(self) -> bool:
         """Requests that move the robot or change state need the token."""
         return self.token is not None
+
+    @property
+    def read_requires_token(self) -> bool:
+        """Reads (state, streams, cameras, 3-D view) need the token too."""
+        return self.token is not None and not self.anonymous_read
 
     @property
     def db_path(self) -> Path:
@@ -146,6 +160,8 @@ class Settings:
             values["host"] = env["TRIROD_HOST"]
         if env.get("TRIROD_PORT"):
             values["port"] = int(env["TRIROD_PORT"])
+        if env.get("TRIROD_ALLOWED_HOSTS"):
+            values["allowed_hosts"] = tuple(h.strip() for h in env["TRIROD_ALLOWED_HOSTS"].split(",") if h.strip())
         if env.get("TRIROD_CORS_ORIGINS"):
             values["cors_origins"] = tuple(o.strip() for o in env["TRIROD_CORS_ORIGINS"].split(",") if o.strip())
         values.update({k: v for k, v in overrides.items() if v is not None})

@@ -18,6 +18,7 @@ import numpy as np
 from model import RobotConfig, load_config
 from model.errors import ConfigError, TriRodError
 from model.imaging.camera import Camera, default_cameras, load_camera_file
+from model.imaging.views import check_cameras_see_robot
 
 from .board_holder import SimulatedBoardHolder
 from .devices import HardwareRobot, PreviewSource, RigCameras
@@ -48,16 +49,23 @@ class Setup:
     fixture their poses are registered to the robot's frame: :func:`registered_to_robot`)."""
 
 
-def load_calibration(settings: Settings, fallback: list[Camera] | None) -> tuple[list[Camera], str, dict | None]:
+def load_calibration(settings: Settings, fallback: list[Camera] | None,
+                     config: RobotConfig) -> tuple[list[Camera], str, dict | None]:
     """Calibration file flag, else the one saved by ``PUT /api/calibration``, else ``fallback``:
-    the cameras, where they come from, and the file's ``calibration`` entry (None: none)."""
+    the cameras, where they come from, and the file's ``calibration`` entry (None: none).
+    Every camera of a file must see the robot (:func:`check_cameras_see_robot`)."""
     if settings.calibration_file is not None:
         cams, extra = load_camera_file(settings.calibration_file)
+        try:
+            check_cameras_see_robot(cams, config)
+        except ConfigError as exc:
+            raise ConfigError(f"--calibration {settings.calibration_file}: {exc}") from None
         return cams, str(settings.calibration_file), _entry(extra)
     saved = settings.saved_calibration_path
     if saved.is_file():
         try:
             cams, extra = load_camera_file(saved)
+            check_cameras_see_robot(cams, config)
         except ConfigError as exc:
             raise ConfigError(f"the calibration saved in the data directory is unusable ({exc}); "
                               "move it away or pass --calibration FILE") from None
@@ -128,7 +136,7 @@ def _simulated(settings: Settings, config: RobotConfig) -> Setup:
     world.set_load(settings.sim_force)
     preview = PreviewSource(settings.twin_seed, config, lambda: (world.true_q(), np.array(world.force)),
                             process=settings.preview_process)
-    calibration, source, entry = load_calibration(settings, default_cameras())
+    calibration, source, entry = load_calibration(settings, default_cameras(), config)
     return Setup(
         config=config,
         config_source=_config_source(settings),
@@ -146,7 +154,7 @@ def _simulated(settings: Settings, config: RobotConfig) -> Setup:
 def _real(settings: Settings, config: RobotConfig) -> Setup:
     from hardware import OpenCVCamera, open_robot
 
-    calibration, source, entry = load_calibration(settings, None if settings.camera_devices else default_cameras())
+    calibration, source, entry = load_calibration(settings, None if settings.camera_devices else default_cameras(), config)
     cams = []
     for i, dev in enumerate(settings.camera_devices):
         name = calibration[i].name if i < len(calibration) else f"camera{i}"

@@ -4,8 +4,9 @@ viser's own server listens on a loopback port only (``Settings.viser_port``, 0: 
 port). ``GET /viser/...`` forwards to its HTTP side (the single-file web client);
 ``WS /viser/`` accepts the browser's ``viser-v*`` subprotocol and pumps messages both ways
 to viser's WebSocket, with compression off and no size limit. The view is read-only (its
-GUI holds view options only); when the server needs a token the WebSocket needs it too
-(``trirod_token`` cookie or ``?token=``), as the page does.
+GUI holds view options only); the access guard (:mod:`app.dashboard.access`) applies to it
+as to every route: the server's host names, the page's own origin, and the token (the page's
+cookie or a Bearer header) when reads need it.
 
 viser's page itself gets one addition: ``<script src="/static/viser_render.js">`` first in its
 ``<head>``, before viser's own script, so that it can set the WebGL context's attributes and
@@ -24,8 +25,6 @@ import websockets
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response
 from websockets.asyncio.client import connect
-
-from .api.deps import token_matches
 
 log = logging.getLogger("trirod.viser_proxy")
 
@@ -70,16 +69,10 @@ def make_router() -> APIRouter:
 
     async def viser_ws(ws: WebSocket) -> None:
         port = _port(ws.app)
-        settings = ws.app.state.settings
         if port is None:
             await ws.close(code=1011, reason="3-D view not running")
             return
         upstream_ws = f"ws://127.0.0.1:{port}/"
-        if settings.token is not None:
-            given = ws.cookies.get("trirod_token") or ws.query_params.get("token") or ""
-            if not token_matches(settings, given):
-                await ws.close(code=1008, reason="token required")
-                return
         offered = [p.strip() for p in ws.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
         proto = next((p for p in offered if p.startswith("viser-v")), None)
         try:

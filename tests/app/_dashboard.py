@@ -21,6 +21,9 @@ UNSAFE_Q_DEG = (90.0, 90.0, 90.0)
 STRICT_ROBOT = "[robot]\nsafety_factor = 1.5\n"
 """The default robot with the first revision's safety factor (yield / 1.5 = 2.4 GPa): its
 safe region ends inside the joint box, so refusals can be tested."""
+BASE_URL = "http://127.0.0.1:8080"
+"""Where the test clients send their requests: a name the server serves (the access guard
+refuses Starlette's default ``testserver`` as it refuses any name it does not serve)."""
 SIM_FORCE = (0.0, 0.0, -0.3)
 """A 30.6 g mass hangs on the simulated sphere."""
 
@@ -32,8 +35,21 @@ def make_settings(tmp: Path, **changes: Any) -> Settings:
     return Settings(**values)
 
 
+class DashboardClient(TestClient):
+    """A test client that sends its requests and WebSocket handshakes to :data:`BASE_URL`
+    (Starlette's WebSocket sessions otherwise always name ``testserver``)."""
+
+    def __init__(self, app, **kwargs: Any) -> None:
+        super().__init__(app, base_url=kwargs.pop("base_url", BASE_URL), **kwargs)
+
+    def websocket_connect(self, url: str, *args: Any, **kwargs: Any):  # type: ignore[override]
+        if url.startswith("/"):
+            url = str(self.base_url).replace("http", "ws", 1).rstrip("/") + url
+        return super().websocket_connect(url, *args, **kwargs)
+
+
 def client_for(settings: Settings) -> Iterator[TestClient]:
-    with TestClient(create_app(settings)) as client:
+    with DashboardClient(create_app(settings)) as client:
         yield client
 
 

@@ -103,6 +103,17 @@ def test_bad_calibration_file_and_bad_numbers(files, capsys):
     assert "joint box" in capsys.readouterr().err
 
 
+def test_a_calibration_that_does_not_see_the_robot_is_one_line(files, capsys):
+    data = json.loads(Path(files["calib"]).read_text())
+    data["cameras"][1]["tvec"] = [0.0, 0.0, 1e9]
+    bad = files["dir"] / "far.json"
+    bad.write_text(json.dumps(data))
+    assert main(["estimate", "joints", "--images", *files["unloaded"], "--calib", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "does not see the robot" in err and f"camera {data['cameras'][1]['name']}" in err
+    assert err.count("\n") == 1
+
+
 def test_an_unreliable_estimate_exits_4(files, capsys):
     # the unloaded images with the middle of every rod blacked out in one camera
     d = files["dir"]

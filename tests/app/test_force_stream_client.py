@@ -47,7 +47,7 @@ def test_client_measures_rate_and_latency(capsys) -> None:
     assert out["messages"] == 40 and out["sequence_gaps"] == 0
     assert 50 < out["rate_hz"] < 110
     assert 1.9 < out["latency_ms"]["median"] < 50
-    assert seen["path"] == "/api/force/ws?token=s3cret" and seen["auth"] == "Bearer s3cret"
+    assert seen["path"] == "/api/force/ws" and seen["auth"] == "Bearer s3cret"
 
 
 def test_client_reports_a_refused_connection(capsys) -> None:

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import hmac
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from ..access import AccessRule
 from ..hub import Hub
 from ..motion import MotionService
 from ..previews import PreviewService
@@ -44,20 +44,18 @@ async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def token_matches(settings: Settings, given: str) -> bool:
-    """The one token comparison (constant time); True when the server has no token."""
-    if settings.token is None:
-        return True
-    return hmac.compare_digest(given.encode(), settings.token.encode())
+async def get_access(request: Request) -> AccessRule:
+    return request.app.state.access
 
 
 async def require_token(request: Request,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+                        _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
     """Requests that move the robot or change state carry ``Authorization: Bearer TOKEN``
-    (or the ``trirod_token`` cookie the dashboard page sets) when the server has a token."""
-    settings: Settings = request.app.state.settings
-    given = credentials.credentials if credentials is not None else request.cookies.get("trirod_token", "")
-    if not token_matches(settings, given):
+    (or the ``trirod_token`` cookie the dashboard page sets) when the server has a token.
+    The access guard (:mod:`app.dashboard.access`) refuses them before they get here; this
+    dependency names the scheme in the OpenAPI and applies the same rule again."""
+    rule: AccessRule = request.app.state.access
+    if not rule.authorised(request.headers):
         raise HTTPException(
             status_code=401,
             detail="this request moves the robot or changes state: send Authorization: Bearer <token>",
@@ -72,3 +70,4 @@ RunsDep = Annotated[RunService, Depends(get_runs)]
 StoreDep = Annotated[RunStore, Depends(get_store)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 TokenDep = Annotated[None, Depends(require_token)]
+AccessDep = Annotated[AccessRule, Depends(get_access)]

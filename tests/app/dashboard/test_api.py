@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ..conftest_helpers import wait_for
-from .._dashboard import SAFE_Q_DEG, STRICT_ROBOT, UNSAFE_Q_DEG, client_for, make_settings, near, present_deg, wait_run
+from .._dashboard import DashboardClient, SAFE_Q_DEG, STRICT_ROBOT, UNSAFE_Q_DEG, client_for, make_settings, near, present_deg, wait_run
 
 
 @pytest.fixture(scope="module")
@@ -238,6 +238,31 @@ def test_calibration_round_trip_and_a_calibration_of_other_cameras_is_refused(cl
     assert client.put("/api/calibration", json={"cameras": cal["cameras"]}).status_code == 200  # restore
 
 
+def test_a_calibration_whose_cameras_do_not_see_the_robot_is_refused(client):
+    cal = client.get("/api/calibration").json()
+    saved = cal["source"]
+    before = open(saved).read() if saved.endswith(".json") else None
+    behind = json.loads(json.dumps(cal["cameras"]))
+    behind[1]["rvec"] = [0.0, 0.0, 0.0]  # above the robot, looking up: it is behind the camera
+    behind[1]["tvec"] = [0.0, 0.0, -0.5]
+    far = json.loads(json.dumps(cal["cameras"]))
+    far[0]["tvec"] = [0.0, 0.0, 1e9]
+    aside = json.loads(json.dumps(cal["cameras"]))
+    aside[0]["K"][0][2] += 5000.0  # the principal point far off: the sphere leaves the image
+    for cams, camera, words in ((behind, cal["cameras"][1]["name"], "behind it"),
+                                (far, cal["cameras"][0]["name"], "m away"),
+                                (aside, cal["cameras"][0]["name"], "outside its 2560 x 1920 image")):
+        r = client.put("/api/calibration", json={"cameras": cams})
+        assert r.status_code == 409, r.text
+        detail = r.json()["detail"]
+        assert "does not see the robot" in detail and f"camera {camera}" in detail and words in detail, detail
+    if before is not None:
+        assert open(saved).read() == before
+    assert client.get("/api/calibration").json()["cameras"] == cal["cameras"]  # nothing changed
+    run = wait_run(client, client.post("/api/estimations", json={"kind": "joints"}).json()["id"])
+    assert run["status"] == "done", run
+
+
 def test_simulated_load(home):
     r = home.put("/api/simulation/load", json={"force_n": [0.0, 0.01, -0.2]})
     assert r.status_code == 200 and r.json()["force_n"] == pytest.approx([0.0, 0.01, -0.2])
@@ -323,14 +348,13 @@ def test_a_tared_force_tracking_run_refines_frame_by_frame(home):
 def test_without_estimators_runs_get_503_with_the_reason(tmp_path):
     from dataclasses import replace
 
-    from fastapi.testclient import TestClient
 
     from app.dashboard.main import create_app
     from app.dashboard.setup import build_setup
 
     settings = make_settings(tmp_path)
     setup = replace(build_setup(settings), estimators_unavailable="estimators not available: not in this build")
-    with TestClient(create_app(settings, setup=setup)) as c:
+    with DashboardClient(create_app(settings, setup=setup)) as c:
         r = c.post("/api/estimations", json={"kind": "joints"})
         assert r.status_code == 503 and r.json()["detail"] == "estimators not available: not in this build"
         assert c.get("/api/state").json()["estimators_unavailable"] == r.json()["detail"]
@@ -489,7 +513,7 @@ def test_the_force_stream_needs_the_token_off_loopback(tmp_path):
             with c.websocket_connect("/api/force/ws") as ws:
                 ws.receive_text()
         assert info.value.code == 1008
-        with c.websocket_connect(f"/api/force/ws?token={token}") as ws:
+        with c.websocket_connect("/api/force/ws", headers={"Authorization": f"Bearer {token}"}) as ws:
             assert json.loads(ws.receive_text())["fused"]
 
 

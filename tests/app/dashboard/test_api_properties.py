@@ -12,21 +12,22 @@ from pathlib import Path
 
 import pytest
 import schemathesis
-from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
 
 from app.dashboard.main import create_app
 
 from ..conftest_helpers import wait_for
-from .._dashboard import make_settings
+from .._dashboard import DashboardClient, make_settings
 
-APP = create_app(make_settings(Path(tempfile.mkdtemp(prefix="trirod-fuzz-")), sim_force=(0.0, 0.0, 0.0)))
+# schemathesis's in-process transport names its host "testserver": this server serves that name
+APP = create_app(make_settings(Path(tempfile.mkdtemp(prefix="trirod-fuzz-")), sim_force=(0.0, 0.0, 0.0),
+                               allowed_hosts=("testserver",)))
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP).exclude(path_regex="/stream$")
 
 
 @pytest.fixture(scope="module", autouse=True)
 def running_app():
-    with TestClient(APP) as client:  # the lifespan: services started, stopped after the module
+    with DashboardClient(APP) as client:  # the lifespan: services started, stopped after the module
         # the first previews exist before any request (the one 503 a fresh server gives, by design)
         wait_for(lambda: client.get("/api/cameras/0/frame.jpg").status_code == 200, 60, what="a first preview")
         yield

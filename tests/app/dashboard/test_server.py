@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from app.contracts.estimates import EstimationOptions
@@ -18,7 +17,7 @@ from app.dashboard.store import INTERRUPTED_MESSAGE, RunStore, StoreError
 from app.dashboard.viser_proxy import RENDER_SCRIPT, with_render_script
 
 from ..conftest_helpers import wait_for
-from .._dashboard import SAFE_Q_DEG, client_for, make_settings, wait_run
+from .._dashboard import DashboardClient, SAFE_Q_DEG, client_for, make_settings, wait_run
 
 TOKEN = "s3cret-token-for-tests"
 
@@ -47,8 +46,6 @@ def secured(tmp_path_factory):
 def test_state_changing_requests_need_the_token(secured):
     c = secured
     assert c.get("/api/health").json()["auth_required"] is True
-    assert c.get("/api/state").status_code == 200  # reading is open
-    assert c.get("/api/estimations").status_code == 200
     for method, path, body in [
         ("PUT", "/api/joints", {"q_deg": [1, 1, 1]}),
         ("POST", "/api/estimations", {"kind": "force"}),
@@ -63,8 +60,8 @@ def test_state_changing_requests_need_the_token(secured):
         assert "token" in r.json()["detail"] and r.headers["www-authenticate"] == "Bearer"
         r = c.request(method, path, json=body, headers={"Authorization": "Bearer wrong-token-value"})
         assert r.status_code == 401
-    assert c.get("/api/state").json()["joints"]["commanded_deg"] == pytest.approx([0, 0, 0], abs=1e-6)
     good = {"Authorization": f"Bearer {TOKEN}"}
+    assert c.get("/api/state", headers=good).json()["joints"]["commanded_deg"] == pytest.approx([0, 0, 0], abs=1e-6)
     assert c.put("/api/joints", json={"q_deg": [1, 1, 1]}, headers=good).status_code == 200
     c.cookies.set("trirod_token", TOKEN)  # the dashboard page's cookie works too
     assert c.post("/api/stop").status_code == 200
@@ -77,15 +74,16 @@ def test_the_openapi_names_the_token_as_a_security_scheme(secured):
     schemes = spec["components"]["securitySchemes"]
     assert any(s["type"] == "http" and s["scheme"] == "bearer" for s in schemes.values())
     assert spec["paths"]["/api/joints"]["put"]["security"]
-    assert "security" not in spec["paths"]["/api/state"]["get"]
+    assert spec["paths"]["/api/state"]["get"]["security"]  # off loopback reads need it too
+    assert "security" not in spec["paths"]["/api/health"]["get"]
 
 
 def test_cors_is_off_unless_asked_for(tmp_path):
     origin = "http://lab-tablet.example"
-    with TestClient(create_app(make_settings(tmp_path / "a"))) as c:
+    with DashboardClient(create_app(make_settings(tmp_path / "a"))) as c:
         r = c.get("/api/state", headers={"Origin": origin})
         assert "access-control-allow-origin" not in r.headers
-    with TestClient(create_app(make_settings(tmp_path / "b", cors_origins=(origin,)))) as c:
+    with DashboardClient(create_app(make_settings(tmp_path / "b", cors_origins=(origin,)))) as c:
         r = c.get("/api/state", headers={"Origin": origin})
         assert r.headers["access-control-allow-origin"] == origin
         r = c.get("/api/state", headers={"Origin": "http://elsewhere.example"})
@@ -126,7 +124,7 @@ def test_a_file_that_is_not_a_store_is_one_clear_error(tmp_path):
 
 def test_runs_survive_a_restart(tmp_path):
     settings = make_settings(tmp_path)
-    with TestClient(create_app(settings)) as c:
+    with DashboardClient(create_app(settings)) as c:
         assert c.put("/api/joints", json={"q_deg": list(SAFE_Q_DEG)}).status_code == 200
         finished = c.post("/api/estimations", json={"kind": "joints"}).json()["id"]
         before = wait_run(c, finished)
@@ -134,7 +132,7 @@ def test_runs_survive_a_restart(tmp_path):
         live = c.post("/api/estimations", json={"kind": "joints", "options": {"track": True}}).json()["id"]
         wait_for(lambda: (a := c.get("/api/state").json()["active_run"]) and a["iterations"] >= 1, 30)
         # the server stops while the tracking run is live
-    with TestClient(create_app(settings)) as c:
+    with DashboardClient(create_app(settings)) as c:
         assert c.get(f"/api/estimations/{finished}").json() == before
         cut = c.get(f"/api/estimations/{live}").json()
         assert cut["status"] == "failed" and cut["message"] == INTERRUPTED_MESSAGE
@@ -147,7 +145,7 @@ def test_the_3d_view_page_loads_the_render_script_before_viser(tmp_path):
     assert with_render_script(b"<!doctype html><HTML><Head lang=x><meta charset=utf-8></head>") == (
         b"<!doctype html><HTML><Head lang=x>" + RENDER_SCRIPT + b"<meta charset=utf-8></head>")
     assert with_render_script(b"<header>no head</header>") == b"<header>no head</header>"
-    with TestClient(create_app(make_settings(tmp_path, enable_scene=True))) as c:
+    with DashboardClient(create_app(make_settings(tmp_path, enable_scene=True))) as c:
         html = c.get("/viser/").content
         assert html.count(RENDER_SCRIPT) == 1
         assert html.find(b"<script") == html.find(RENDER_SCRIPT) < html.find(b"<script", html.find(RENDER_SCRIPT) + 1)
@@ -156,7 +154,7 @@ def test_the_3d_view_page_loads_the_render_script_before_viser(tmp_path):
 
 
 def test_the_3d_view_through_one_port_is_a_view_only(tmp_path):
-    with TestClient(create_app(make_settings(tmp_path, enable_scene=True))) as c:
+    with DashboardClient(create_app(make_settings(tmp_path, enable_scene=True))) as c:
         assert c.get("/api/health").json()["view"] == "at /viser/"
         r = c.get("/viser/")
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/html") and b"<html" in r.content
@@ -178,7 +176,7 @@ def test_the_3d_view_draws_a_tared_force_estimate_its_ghost_and_its_stale_mark(t
     """The arrow, its label and the ghost rods follow the estimate in the scene; once the robot
     moves they turn grey (viser's colour setters take arrays only: a tuple failed every update)."""
     caplog.set_level("ERROR", logger="trirod.scene")
-    with TestClient(create_app(make_settings(tmp_path, enable_scene=True))) as c:
+    with DashboardClient(create_app(make_settings(tmp_path, enable_scene=True))) as c:
         scene = c.app.state.scene
         assert c.put("/api/simulation/load", json={"force_n": [0.0, 0.0, 0.0]}).status_code == 200
         assert c.put("/api/joints", json={"q_deg": list(SAFE_Q_DEG)}).status_code == 200
@@ -204,7 +202,7 @@ def test_the_3d_view_draws_a_tared_force_estimate_its_ghost_and_its_stale_mark(t
 
 def test_the_3d_view_needs_the_token_off_loopback(tmp_path):
     settings = make_settings(tmp_path, enable_scene=True, host="0.0.0.0", token=TOKEN)
-    with TestClient(create_app(settings)) as c:
+    with DashboardClient(create_app(settings)) as c:
         with pytest.raises(WebSocketDisconnect) as info:
             with c.websocket_connect("/viser/", subprotocols=["viser-v1.1.1"]) as ws:
                 ws.receive_bytes()

@@ -6,28 +6,17 @@ import asyncio
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 
-from ..deps import token_matches
-
 router = APIRouter(prefix="/api/force", tags=["force"])
 
 
 @router.websocket("/ws")
-async def force_websocket(ws: WebSocket, rate_hz: float = Query(100.0, ge=1.0, le=100.0),
-                          token: str | None = Query(None)) -> None:
+async def force_websocket(ws: WebSocket, rate_hz: float = Query(100.0, ge=1.0, le=100.0)) -> None:
     """WebSocket: the fused force on the sphere with its covariance and its sources (vision,
     currents), one JSON text message per servo reading (the control rate, 100 Hz; fewer with
     ``rate_hz``), each timestamped (``t`` monotonic and ``wall_time`` Unix, of the reading).
     The message is :class:`model.fusion.messages.ForceMessage` (schema:
-    docs/force_message.schema.json). Reading needs no token on loopback; off loopback the
-    token is needed (``?token=``, ``Authorization: Bearer`` or the page's cookie)."""
-    settings = ws.app.state.settings
-    if settings.token is not None:
-        auth = ws.headers.get("authorization", "")
-        bearer = auth[7:].strip() if auth.lower().startswith("bearer ") else ""
-        given = token or bearer or ws.cookies.get("trirod_token", "")
-        if not token_matches(settings, given):
-            await ws.close(code=1008, reason="token required")
-            return
+    docs/force_message.schema.json). The access guard applies: with a token, it is needed
+    (``Authorization: Bearer`` or the page's cookie) unless the server allows anonymous reads."""
     await ws.accept()
     stream = ws.app.state.force
     q, sub = stream.subscribe(asyncio.get_running_loop(), rate_hz)
