@@ -117,6 +117,9 @@ class Estimate(Public):
     message: str
     """``"; ".join(reasons)``, or "ok"."""
     reasons: list[str] = Field(default_factory=list)
+    notes: list[str] = Field(default_factory=list)
+    """What the images lacked that the estimate did without (e.g. "camera 'right': rod 2 hidden
+    from 35 to 60 % of its length"): the estimate uses the rest."""
     q_rad: Vec3
     """Estimated (joints, or force with free joints) or assumed joints [rad]."""
     q_deg: Vec3
@@ -160,7 +163,7 @@ class Estimate(Public):
             local_fits=int(s.get("refined", 0)), table_build_s=finite_or_none(s.get("table_build_s")))
         return cls(
             kind="joints", method=est.method, converged=bool(est.converged), reliable=bool(est.reliable),
-            message=est.message, reasons=list(est.reasons), q_rad=vec(est.q), q_deg=deg(est.q), q_std_rad=vec(std),
+            message=est.message, reasons=list(est.reasons), notes=list(est.notes), q_rad=vec(est.q), q_deg=deg(est.q), q_std_rad=vec(std),
             q_std_deg=deg(std), q_covariance_rad2=_matrix(est.covariance), rms_px=finite_or_none(est.rms_px),
             n_solves=int(est.n_solves), time_s=float(est.time_s), search=search,
             tracking=_tracking(est), **context,
@@ -179,7 +182,7 @@ class Estimate(Public):
             reasons.insert(0, untared_reason(float(np.linalg.norm(force))))
         return cls(
             kind="force", method=est.method, converged=bool(est.converged),
-            reliable=bool(est.reliable) and bool(est.tared), reasons=reasons,
+            reliable=bool(est.reliable) and bool(est.tared), reasons=reasons, notes=list(est.notes),
             message="; ".join(reasons) or "ok", q_rad=vec(est.q), q_deg=deg(est.q),
             q_std_rad=vec(q_std), q_std_deg=deg(q_std), force_n=vec(force),
             force_norm_n=float(np.linalg.norm(force)), force_std_n=vec(std),

@@ -42,9 +42,7 @@ class GeomOptions:
     max_nfev: int = 30
     max_rms_px: float = 2.5
     """An absolute fit with a larger RMS residual is flagged unreliable [px]."""
-    min_coverage: float = 0.6
-    """Fraction of the selected nodes whose edges must be found."""
-    min_explained: float = 0.8
+    min_explained: float = 0.7
     """Fraction of the observed rod pixels within 12 px of the fitted model."""
     model_covariance: bool = True
     """Add the covariance from the model's parameter errors to every estimate's (``G Sigma G^T``,
@@ -60,8 +58,12 @@ class GeomOptions:
     of the configuration and cameras."""
     min_nodes_per_rod: int = 4
     min_rod_fraction: float = 0.5
-    """Each rod's edges must be found at this fraction of its expected nodes, over all cameras
-    and (absolute fits) in every camera that expects at least ``min_nodes_per_rod`` of them."""
+    """A camera sees a rod well when its edges are found at this fraction of the nodes the camera
+    expects (at least ``min_nodes_per_rod``); an absolute fit needs each rod seen well in one
+    camera at least (the parts a camera lost are notes)."""
+    min_rod_fraction_all: float = 0.3
+    """Each rod's edges must be found at this fraction of its expected nodes over all cameras
+    together (less: the estimate is unreliable)."""
     max_load_rms_ratio: float = 0.45
     """Joints (the unloaded robot): flagged as loaded when a force freed at the solution lowers
     the RMS residual below this fraction of the zero-force fit's (and is at least
@@ -101,41 +103,67 @@ def _near_parts(eq: Equilibrium, cam: Camera, pixels: np.ndarray, margin: float 
     return near
 
 
+def lost_spans(ok: np.ndarray, expected: np.ndarray, *, min_fraction: float = 0.1) -> list[tuple[float, float]]:
+    """The runs of a rod's nodes that were expected (``expected``, (M,) bool) but whose edges
+    were not found (``ok``), as (start, end) fractions of the rod's length from its base;
+    runs shorter than ``min_fraction`` of the rod are left out (single nodes come and go)."""
+    M = ok.size
+    missing = expected & ~ok
+    spans, k = [], 0
+    while k < M:
+        if not missing[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < M and (missing[j + 1] or not expected[j + 1]) and not ok[j + 1]:
+            j += 1
+        if (j - k + 1) / max(M - 1, 1) >= min_fraction:
+            spans.append((k / (M - 1), j / (M - 1)))
+        k = j + 1
+    return spans
+
+
 def _reliability(fit: geo.FitResult, obs: Observation, opts: GeomOptions, *, absolute: bool,
-                 chamfer: bool = True) -> list[str]:
-    """Reasons to distrust a geometric fit (empty: reliable)."""
-    reasons = []
+                 chamfer: bool = True) -> tuple[list[str], list[str]]:
+    """Reasons to distrust a geometric fit (empty: reliable), and notes on what the images
+    lacked that the fit did without.
+
+    A rod hidden in one camera (a finger, a cable, out of view) is a note naming the camera,
+    the rod and the part of it; the estimate uses the rest. It is a reason only when a rod is
+    seen at too few of its nodes over all cameras together, or in too few cameras to be placed
+    in 3-D (an absolute fit needs each rod in two views; a tared fit, at its reference's nodes)."""
+    reasons: list[str] = []
+    notes: list[str] = []
     if fit.eq is None:
-        return [fit.message]
+        return [fit.message], notes
     if not fit.success:
         reasons.append(f"the fit did not converge ({fit.message})")
     if absolute and fit.rms_px > opts.max_rms_px:
         reasons.append(f"RMS residual {fit.rms_px:.2f} px > {opts.max_rms_px} px (model and image disagree)")
-    if fit.coverage < opts.min_coverage:
-        reasons.append(f"rod edges found at only {100 * fit.coverage:.0f} % of the expected nodes "
-                       "(occlusion, out of view or wrong configuration)")
     if fit.residuals is not None and fit.selection is not None:
-        ok = fit.residuals.ok.reshape(len(obs.views), 3, -1)
+        n_cam = len(obs.views)
+        ok = fit.residuals.ok.reshape(n_cam, 3, -1)
         sel = np.stack(fit.selection.use)
-        per_rod = ok.sum(axis=(0, 2))
-        expected = np.maximum(sel.sum(axis=(0, 2)), 1)
-        for i, n in enumerate(per_rod):
-            # absolute fits: every camera that should see the rod must (else one view alone
-            # would pass); a tared fit measures once at its reference, whose edges a large load
-            # moves out of reach at some nodes (the photometric stage then uses every pixel)
-            per_camera = []
-            for ci, view in enumerate(obs.views if absolute else ()):
+        for i in range(3):
+            n_i, e_i = int(ok[:, i].sum()), int(sel[:, i].sum())
+            seen_in = 0
+            for ci, view in enumerate(obs.views):
                 n_c, e_c = int(ok[ci, i].sum()), int(sel[ci, i].sum())
-                if e_c >= opts.min_nodes_per_rod and n_c < opts.min_rod_fraction * e_c:
-                    per_camera.append(f"rod {i + 1} is seen at only {n_c} of {e_c} nodes in camera "
-                                      f"{view.camera.name!r} (occluded or out of view)")
-            reasons += per_camera
-            if not per_camera and (n < opts.min_nodes_per_rod or n < opts.min_rod_fraction * expected[i]):
-                reasons.append(f"rod {i + 1} is seen at only {int(n)} of {int(expected[i])} nodes "
+                if e_c >= opts.min_nodes_per_rod and n_c >= opts.min_rod_fraction * e_c:
+                    seen_in += 1
+                for a, b in lost_spans(ok[ci, i], sel[ci, i]):
+                    notes.append(f"camera {view.camera.name!r}: rod {i + 1} hidden from {100 * a:.0f} to "
+                                 f"{100 * b:.0f} % of its length (an object in front, or out of view)")
+            if n_i < opts.min_nodes_per_rod or n_i < opts.min_rod_fraction_all * max(e_i, 1):
+                reasons.append(f"rod {i + 1} is seen at only {n_i} of {e_i} nodes over all cameras "
                                "(occluded or out of view)")
+            elif absolute and seen_in == 0:
+                reasons.append(f"rod {i + 1} is seen well in no camera (at most {opts.min_rod_fraction:.0%} of "
+                               "its nodes in each): too little to place it")
     if not chamfer:
-        return reasons
-    # the reverse chamfer at the solution: observed rods the model does not explain
+        return reasons, notes
+    # the reverse chamfer at the solution: observed rods the model does not explain (a fit in a
+    # wrong basin); pixels on the model's arms and sphere (their highlights) left out
     mv = geo.evaluate(fit.eq.config, geo.Parameters((0, 1, 2), np.concatenate([fit.eq.q, fit.eq.force])),
                       np.asarray(fit.eq.q), obs, initial=fit.eq, jacobian=False)
     if mv is not None:
@@ -145,16 +173,16 @@ def _reliability(fit: geo.FitResult, obs: Observation, opts: GeomOptions, *, abs
             nn = mv.pix[ci].shape[0] * mv.pix[ci].shape[1]
             rev = r[start + nn:start + nn + len(view.rod_pixels)]
             start += nn + len(view.rod_pixels)
-            rev = rev[~_near_parts(fit.eq, view.camera, view.rod_pixels)]  # arm highlights, sphere rim
+            rev = rev[~_near_parts(fit.eq, view.camera, view.rod_pixels)]
             if rev.size and np.mean(rev < 12.0) < opts.min_explained:
                 reasons.append(f"camera {view.camera.name!r}: {100 * np.mean(rev >= 12.0):.0f} % of the observed "
                                "rod pixels are far from the model (wrong configuration or unknown object)")
     for view in obs.views:
         share = _foreign_share(fit.eq, view, opts)
         if share > opts.max_foreign_area:
-            reasons.append(f"camera {view.camera.name!r}: a bright region near the rods that the model does not "
-                           f"explain ({100 * share:.0f} % of the rods' area: a foreign object in view?)")
-    return reasons
+            notes.append(f"camera {view.camera.name!r}: a bright object near the rods that the model does not "
+                         f"explain ({100 * share:.0f} % of the rods' area)")
+    return reasons, notes
 
 
 def _foreign_share(eq: Equilibrium, view, opts: GeomOptions) -> float:
@@ -253,7 +281,7 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
                       should_stop=should_stop, progress=progress)
     except geo.Stopped:
         raise Cancelled("joint estimation stopped on request") from None
-    reasons = _reliability(fit, obs, opts, absolute=True)
+    reasons, notes = _reliability(fit, obs, opts, absolute=True)
     load = _load_test(fit, obs, config, opts) if not reasons else None
     if load is not None and load["rms_ratio"] < opts.max_load_rms_ratio \
             and np.linalg.norm(load["force_n"]) >= opts.min_load_n:
@@ -284,6 +312,7 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
             cov = cov_noise + tol
     return JointEstimate(
         q=q, converged=fit.success, reliable=not reasons, message="; ".join(reasons) or "ok", reasons=tuple(reasons),
+        notes=tuple(notes),
         covariance=cov, method=method, n_solves=fit.n_solves, time_s=time.perf_counter() - t0,
         rms_px=fit.rms_px, n_nodes=fit.n_used, equilibrium=fit.eq,
         tare={"obs": obs, "cache": {}},
@@ -365,7 +394,7 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
                       max_nfev=10 if (ref is not None and opts.photometric) else opts.max_nfev, should_stop=should_stop, progress=progress)
     except geo.Stopped:
         raise Cancelled("force estimation stopped on request") from None
-    reasons = _reliability(fit, obs, opts, absolute=ref is None, chamfer=ref is None)
+    reasons, notes = _reliability(fit, obs, opts, absolute=ref is None, chamfer=ref is None)
     details = {}
     if ref is None and not free_joints and fit.eq is not None:  # (also when other checks failed: the likely cause)
         shift = _joint_shift(fit, obs, config, params, opts, sampling, window, should_stop)
@@ -433,7 +462,7 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
         details["model_uncertainty"] = u.source
     return ForceEstimate(
         force=v[3:], converged=converged, reliable=not reasons, message="; ".join(reasons) or "ok", reasons=tuple(reasons),
-        covariance=cov6[3:, 3:] if cov is not None else None, method=method,
+        notes=tuple(notes), covariance=cov6[3:, 3:] if cov is not None else None, method=method,
         n_solves=n_solves, time_s=time.perf_counter() - t0, q=v[:3], tared=ref is not None,
         rms_px=fit.rms_px, equilibrium=fit.eq,
         details={"stages": fit.stages, "inflation": fit.inflation, "coverage": fit.coverage,

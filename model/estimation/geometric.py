@@ -41,6 +41,7 @@ from ..imaging.render import hermite_upsample, project_centrelines, scene_from_e
 from ..mechanics.sensitivity import sensitivities
 from ..mechanics.solver import Equilibrium, solve
 from .observe import Observation, View, sample_bilinear
+from .profiles import fit_rod_profiles
 
 ARM_RADIUS = 0.004
 """Radius of the arm bars used to exclude nodes near them [m] (render.Scene default)."""
@@ -272,44 +273,14 @@ def edge_offsets(view: View, pix: np.ndarray, normals: np.ndarray, half_width: n
     lo = np.clip(idx[None, :] - wbox[:, None] // 2, 0, g.shape[1])
     hi = np.clip(lo + wbox[:, None], 0, g.shape[1])
     box = (np.take_along_axis(cs, hi, 1) - np.take_along_axis(cs, lo, 1)) / np.maximum(hi - lo, 1)
-    c0 = np.argmax(box, axis=1)
-    bright = box[np.arange(K), c0] > (view.threshold - view.background)
-    d = np.zeros_like(g)
-    d[:, 1:-1] = (g[:, 2:] - g[:, :-2]) / (2 * h)
-    reach = np.rint((half_width + 3.0) / h).astype(int)
-    left_win = (idx[None, :] >= (c0 - reach)[:, None]) & (idx[None, :] <= c0[:, None])
-    right_win = (idx[None, :] >= c0[:, None]) & (idx[None, :] <= (c0 + reach)[:, None])
-    iL = np.argmax(np.where(left_win, d, -np.inf), axis=1)
-    iR = np.argmin(np.where(right_win, d, np.inf), axis=1)
-    rows = np.arange(K)
-    # sub-pixel edge: centroid of the gradient magnitude in a window of +-EDGE_HALF px,
-    # re-centred on the centroid itself (twice, with fractional end weights): the window then
-    # sits symmetrically on the edge wherever the samples fall, so the estimate does not
-    # follow the model's position (no "window pull") and shows no pixel locking
-    m = int(math.ceil(EDGE_HALF / h)) + 2
-    offs = np.arange(-m, m + 1)
-    n_samples = g.shape[1]
-
-    def centroid(i, sign):
-        j = np.clip(i[:, None] + offs[None, :], 0, n_samples - 1)
-        val = np.maximum(sign * d[rows[:, None], j], 0.0)
-        c = i.astype(float)
-        for _ in range(3):
-            wgt = np.clip(EDGE_HALF / h + 0.5 - np.abs(j - c[:, None]), 0.0, 1.0) * val
-            c = (wgt * j).sum(axis=1) / np.maximum(wgt.sum(axis=1), 1e-12)
-        return c * h - n_s * h, sign * d[rows, i]
-
-    sL, gL = centroid(iL, 1.0)
-    sR, gR = centroid(iR, -1.0)
-    width = sR - sL
-    grad_min = 4.0 * view.noise / h
-    ok = (
-        bright
-        & (gL > grad_min) & (gR > grad_min)
-        & (width > 0.5 * 2 * half_width) & (width < 1.6 * 2 * half_width + 2.0)
-        & (iL > 1) & (iR < g.shape[1] - 2)
-    )
-    return 0.5 * (sL + sR), width, ok
+    # start at the brightest rod-wide box near the model (within a half width and 3 px)
+    near = np.abs(s)[None, :] <= (half_width + 3.0)[:, None]
+    c0 = np.argmax(np.where(near, box, -np.inf), axis=1)
+    fit = fit_rod_profiles(g, s, s[c0], 2.0 * half_width, view.noise / math.sqrt(len(strip)))
+    ok = fit.ok & (fit.width > 0.5 * 2 * half_width) & (fit.width < 1.6 * 2 * half_width + 2.0)
+    # the whole rod inside the profile (both edges and a blur's reach beyond them)
+    ok &= (np.abs(fit.centre) + 0.5 * fit.width + 2.0 * fit.sigma) < s[-1]
+    return fit.centre, fit.width, ok
 
 
 # --- residuals ---------------------------------------------------------------------------------

@@ -90,12 +90,69 @@ def as_grey(image: np.ndarray, where: str) -> np.ndarray:
     return img
 
 
-def _thin_mask(binary: np.ndarray, max_width: int) -> np.ndarray:
-    """Thin structures of a 0/1 image: the pixels that an opening of ``max_width`` removes."""
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max_width, max_width))
-    thick = cv2.morphologyEx(binary, cv2.MORPH_OPEN, k)
-    thick = cv2.dilate(thick, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3)))
-    return (binary & (1 - thick)).astype(np.uint8)
+MIN_ROD_PIECE_M = 0.006
+"""Shortest piece of rod the coarse mask keeps [m at the robot]: screw heads, highlights of the
+fabric's weave and other small bright spots are shorter."""
+
+
+def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: float) -> np.ndarray:
+    """Bright thin lines of a (coarse) grey image: the rods, and little else of a lab's scene.
+
+    Three tests, each against what a lab puts beside the rods (issue 22):
+
+    - a white top-hat (the image minus its opening by a disk of three rod widths): the
+      backdrop's folds, the light's gradient and everything wider than a rod (servo bodies,
+      the sphere, the arms, objects on the table) are taken away with the local background;
+    - a ridge across the line's normal (the Hessian's most negative eigenvector at the rod's
+      scale): both sides a rod width and a half away darker than the centre by the threshold
+      and by 60 % of its level, which a step (the bright side of an object's edge), a broad
+      highlight and a line wider than a rod (a cable, a finger's rim) do not pass;
+    - pieces at least ``min_length_px`` long (connected components' extent): screw heads, the
+      weave's bright spots and specks of noise are shorter.
+
+    The threshold is 6 times the top-hat's robust spread over the image (the backdrop's
+    texture and the noise together), at least 5 noise sigmas. Hand-written from OpenCV's
+    filters: OpenCV has no ridge detector of this kind (its ximgproc is not in the wheel).
+    """
+    img = small.astype(np.float32, copy=False)
+    k = int(2 * round(1.5 * max(rod_px, 1.0)) + 1)
+    opened = cv2.morphologyEx(img, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    top = img - opened
+    sig = max(0.45 * rod_px, 0.7)
+    blurred = cv2.GaussianBlur(top, (0, 0), sig)
+    dxx = cv2.Sobel(blurred, cv2.CV_32F, 2, 0, ksize=3)
+    dyy = cv2.Sobel(blurred, cv2.CV_32F, 0, 2, ksize=3)
+    dxy = cv2.Sobel(blurred, cv2.CV_32F, 1, 1, ksize=3)
+    half_diff = np.sqrt(0.25 * (dxx - dyy) ** 2 + dxy * dxy)
+    lam1 = 0.5 * (dxx + dyy) - half_diff  # the most negative curvature (across a bright line)
+    # its eigenvector: the line's normal (nx, ny)
+    nx = dxy
+    ny = lam1 - dxx
+    flat = (np.abs(nx) + np.abs(ny)) < 1e-12
+    nx = np.where(flat, 1.0, nx)
+    ny = np.where(flat, 0.0, ny)
+    norm = np.sqrt(nx * nx + ny * ny)
+    nx /= norm
+    ny /= norm
+    d = 1.5 * max(1.0, rod_px) + 0.5
+    h, w = img.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    side = np.maximum(
+        cv2.remap(blurred, gx + d * nx, gy + d * ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
+        cv2.remap(blurred, gx - d * nx, gy - d * ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
+    ridge = blurred - side
+    sub = top[::2, ::2]
+    spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
+    thr = max(6.0 * spread, 5.0 * noise, 2.0)
+    # a rod's sides are dark a rod width and a half away; a cable or a finger's rim is still bright there
+    mask = ((ridge > thr) & (lam1 < 0) & (top > thr) & (ridge > 0.6 * blurred)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return mask
+    extent = np.hypot(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT])
+    keep = extent >= min_length_px
+    keep[0] = False
+    return keep[labels].astype(np.uint8)
 
 
 def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coarse: bool = True) -> View:
@@ -135,7 +192,9 @@ def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coa
                     coarse_mask=np.zeros((0, 0), np.uint8), coarse_dt=empty, coarse_dt_grad=np.zeros((2, 0, 0), np.float32),
                     coarse=COARSE, rod_pixels=np.zeros((0, 2)))
     binary = (small > threshold).astype(np.uint8)
-    thin = _thin_mask(binary, max(5, int(round(24 / COARSE))))
+    distance = float(np.linalg.norm(camera.center_world))
+    px_per_m = camera.fx / max(distance, 1e-3) / COARSE
+    thin = rod_mask(small, ROD_DIAMETER * px_per_m, noise / COARSE, MIN_ROD_PIECE_M * px_per_m)
     if thin.sum() < 10:
         raise InvalidRequest(f"{where}: no rod found in the image")
     dt = cv2.distanceTransform((1 - thin).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)

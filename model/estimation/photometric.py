@@ -10,6 +10,13 @@ pixel's intensity slope, not only the edge positions: it comes within a small fa
 Cramer-Rao bound of the pixel noise. Shading, blur and vignetting need no model: they are
 in the reference. It starts from the geometric estimate (within a few mN), where the warp
 is already nearly right, so two or three iterations suffice.
+
+The light changes between the reference and the measurement in a lab (daylight, auto
+exposure, a lamp moved): the reference is compared through an affine intensity map per
+camera whose gain and offset vary linearly across the image, ``I(x) = (1 + a(x)) I_ref(x - u)
++ b(x)``, six nuisance parameters per camera fitted with the force (their columns are the
+reference's values and ones, times 1, x, y). Without it a 20 % change of exposure moved a
+tared fz by 8 to 14 mN on the lab scenes; the map costs nothing measurable.
 """
 
 from __future__ import annotations
@@ -157,6 +164,7 @@ def refine_force(
     huber_sigmas: float = 3.0,
     cache: dict | None = None,
     shifts: list[np.ndarray] | None = None,
+    light: bool = True,
 ) -> PhotometricResult | None:
     """Gauss-Newton on the pixel intensities over the free force components of ``params``.
 
@@ -164,6 +172,8 @@ def refine_force(
     (loaded minus unloaded, [px]) with respect to P model parameters; the result's
     ``model_gain`` then says how the estimate follows an error of those parameters: the
     intensity residuals move by ``grad I_ref . du`` (the same warp Jacobian as the force's).
+    ``light``: fit the affine intensity map between the reference and these images (module
+    docstring); False: the same light is assumed.
     """
     q = np.asarray(ref_eq.q, float)
     key = ("photometric", sampling, config, round(extra_px, 6))
@@ -183,6 +193,17 @@ def refine_force(
     if all(b is None for b in bands):
         return None
     observed = [None if b is None else v.grey[b.yx].astype(np.float64) for v, b in zip(obs.views, bands)]
+    # the light map's basis per band pixel: 1, x, y (image coordinates over the image's size)
+    lbasis = []
+    for v, b in zip(obs.views, bands):
+        if b is None or not light:
+            lbasis.append(None)
+            continue
+        cam = v.camera
+        lbasis.append(np.column_stack([np.ones(b.t.size), (b.xy[:, 0] - 0.5 * cam.width) / cam.width,
+                                       (b.xy[:, 1] - 0.5 * cam.height) / cam.height]))
+    n_light = sum(6 for lb in lbasis if lb is not None)
+    nuis = np.zeros(n_light)
     x = np.array(x0, float)
     n_solves = 0
     last = ref_eq
@@ -191,6 +212,7 @@ def refine_force(
     converged = False
     dD_fixed = None
     dus: dict[int, np.ndarray] = {}
+    nf = x.size
     for it in range(iterations + 1):
         # chord Gauss-Newton: the displacement field's Jacobian of the first iterate is kept
         mv = geo.evaluate(config, params, x, obs, initial=last, jacobian=dD_fixed is None, sampling=sampling)
@@ -199,6 +221,8 @@ def refine_force(
             return None
         last = mv.eq
         es, Js = [], []
+        light_gain = {}  # per camera: 1 + a(x) at the band's pixels (the warp's derivatives scale by it)
+        k_light = 0
         for ci, band in enumerate(bands):
             if band is None:
                 continue
@@ -210,8 +234,21 @@ def refine_force(
             Jc = np.empty((band.t.size, x.size))
             _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
                        band.origin, observed[ci], e, Jc)
+            Jfull = np.zeros((band.t.size, nf + n_light))
+            if lbasis[ci] is not None:
+                val = observed[ci] - e  # the warped reference
+                lb = lbasis[ci]
+                a = lb @ nuis[k_light:k_light + 3]
+                b_ = lb @ nuis[k_light + 3:k_light + 6]
+                e = e - a * val - b_
+                Jc = Jc * (1.0 + a)[:, None]
+                light_gain[ci] = 1.0 + a
+                Jfull[:, nf + k_light:nf + k_light + 3] = -val[:, None] * lb
+                Jfull[:, nf + k_light + 3:nf + k_light + 6] = -lb
+                k_light += 6
+            Jfull[:, :nf] = Jc
             es.append(e)
-            Js.append(Jc)
+            Js.append(Jfull)
         dD_fixed = True
         e = np.concatenate(es)
         J = np.concatenate(Js)
@@ -221,18 +258,20 @@ def refine_force(
         H = (J * w[:, None]).T @ J
         g_ = (J * w[:, None]).T @ e
         rms = float(np.sqrt(np.mean(e**2)))
-        s2 = float(np.sum(w * e**2) / max(e.size - x.size, 1))
+        s2 = float(np.sum(w * e**2) / max(e.size - J.shape[1], 1))
         try:
-            Hinv = np.linalg.inv(H)
+            Hinv_all = np.linalg.inv(H)
         except np.linalg.LinAlgError:
             return None
+        Hinv = Hinv_all[:nf, :nf]  # the force's marginal (the light map profiled out)
         cov = s2 * Hinv
         if it == iterations:
-            converged = bool(np.all(np.abs(step) < 0.3 * np.sqrt(np.diag(cov)))) if it > 0 else False
+            converged = bool(np.all(np.abs(step[:nf]) < 0.3 * np.sqrt(np.diag(cov)))) if it > 0 else False
             break
-        step = -Hinv @ g_
-        x = x + step
-        if np.all(np.abs(step) < 0.05 * np.sqrt(np.diag(cov))):
+        step = -Hinv_all @ g_
+        x = x + step[:nf]
+        nuis = nuis + step[nf:]
+        if np.all(np.abs(step[:nf]) < 0.05 * np.sqrt(np.diag(cov))):
             converged = True
             break
     gain = None
@@ -241,6 +280,7 @@ def refine_force(
         # segment from the nodes' derivatives: J^T W S is summed per node first (bincount),
         # never forming the (pixels x parameters) matrix (a skinny product that OpenBLAS's
         # threads made take up to 1.5 s on the shared machine).
+        # (with the light map, every column: the force's part of H^-1 J^T W S holds its cross terms)
         Jw = J * w[:, None]  # the last iterate's Jacobian and weights
         B = 0.0
         start = 0
@@ -261,11 +301,11 @@ def refine_force(
             i0 = (band.seg // (M - 1)) * M + band.seg % (M - 1)
             dD = shifts[ci]  # (nodes, 2, P)
             for axis in (0, 1):
-                wa = Jc * grad[:, axis:axis + 1]  # (K, n)
+                wa = Jc * (grad[:, axis] * light_gain.get(ci, 1.0))[:, None]  # (K, n)
                 A = np.stack([np.bincount(i0, wa[:, j] * (1.0 - band.t), minlength=n_nodes)
                               + np.bincount(i0 + 1, wa[:, j] * band.t, minlength=n_nodes)
                               for j in range(wa.shape[1])], axis=1)  # (nodes, n)
                 B = B + A.T @ dD[:, axis, :]
-        gain = Hinv @ B
+        gain = (Hinv_all @ B)[:nf]
     return PhotometricResult(x=x, force=params.full(x)[3:], covariance=cov, n_pixels=int(e.size), rms_dn=rms,
                              iterations=it, converged=converged, n_solves=n_solves, eq=last, model_gain=gain)

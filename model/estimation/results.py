@@ -44,6 +44,10 @@ class JointEstimate:
     details: dict = field(default_factory=dict, repr=False)
     reasons: tuple[str, ...] = ()
     """Why the estimate is unreliable, one sentence per failed check (empty: reliable)."""
+    notes: tuple[str, ...] = ()
+    """What the images lacked that the estimate did without, one sentence each (a part of a rod
+    hidden in one camera, a bright object beside the rods): the estimate uses the rest, and
+    ``reliable`` says whether that was enough."""
 
     @property
     def q_deg(self) -> np.ndarray:
@@ -76,6 +80,10 @@ class ForceEstimate:
     details: dict = field(default_factory=dict, repr=False)
     reasons: tuple[str, ...] = ()
     """Why the estimate is unreliable, one sentence per failed check (empty: reliable)."""
+    notes: tuple[str, ...] = ()
+    """What the images lacked that the estimate did without, one sentence each (a part of a rod
+    hidden in one camera, a bright object beside the rods): the estimate uses the rest, and
+    ``reliable`` says whether that was enough."""
 
     @property
     def std(self) -> np.ndarray | None:

@@ -382,6 +382,29 @@ def default_cameras(*, width: int = 2560, height: int = 1920) -> list[Camera]:
     return cams
 
 
+def webcam_cameras(
+    *,
+    width: int = 1920,
+    height: int = 1080,
+    hfov_deg: float = 65.0,
+    distance: float = 0.40,
+    k1: float = -0.22,
+    k2: float = 0.08,
+    azimuths_deg: tuple[float, float] = (-45.0, 45.0),
+) -> list[Camera]:
+    """Two webcam-class cameras (1280 x 720 to 1920 x 1080, 60 to 70 deg horizontal field of
+    view, a wide lens's barrel distortion) in the default cameras' places but nearer, so that
+    the robot (226 mm tall over the joint box) fills the shorter side: at 1920 x 1080 and 65
+    deg, 0.27 mm per pixel at the robot (the paper's cameras: 0.13 mm), a rod 3.8 px wide."""
+    if not (1 <= width <= 8192 and 1 <= height <= 8192):
+        raise InvalidRequest(f"width, height: expected 1..8192 px, got {width} x {height}")
+    if not 20.0 <= hfov_deg <= 120.0:
+        raise InvalidRequest(f"hfov_deg: expected 20 to 120 deg, got {hfov_deg!r}")
+    focal = 0.5 * width / math.tan(math.radians(0.5 * hfov_deg))
+    return ring_cameras(tuple(math.radians(a) for a in azimuths_deg), ("left", "right"), distance=distance,
+                        focal_px=focal, width=width, height=height, dist=(k1, k2, 0.0, 0.0, 0.0))
+
+
 def ring_cameras(
     azimuths: tuple[float, ...] | list[float],
     names: tuple[str, ...] | list[str],
