@@ -247,12 +247,17 @@ def select_nodes(mv: ModelView, obs: Observation, *, window: float, skip_ends: i
 
 
 def edge_offsets(view: View, pix: np.ndarray, normals: np.ndarray, half_width: np.ndarray,
-                 window: float, strip: tuple[float, ...] = (0.0,)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Observed rod centre along each node's normal, by its two edges.
+                 window: float, strip: tuple[float, ...] = (0.0,), *,
+                 precise: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Observed rod centre along each node's normal.
 
     ``pix`` (K, 2), ``normals`` (K, 2), ``half_width`` (K,) model half widths [px].
+    ``precise``: the rod's image fitted across the profile (:mod:`.profiles`: a cylinder's
+    shading, blur and a background ramp; free of the shading's bias, 20 to 40 us a node);
+    else the midpoint of the two edges' gradient centroids (a few us a node, biased towards
+    the lit side by 0.1 to 0.3 px: good enough to converge on, not to measure with).
     Returns (offset (K,) [px] of the observed centre from the node along the normal,
-    width (K,) [px] between the edges, ok (K,) bool).
+    width (K,) [px] of the rod, ok (K,) bool).
     """
     K = pix.shape[0]
     if K == 0:
@@ -265,22 +270,63 @@ def edge_offsets(view: View, pix: np.ndarray, normals: np.ndarray, half_width: n
     for o in strip:
         pts = (pix + o * tang)[:, None, :] + s[None, :, None] * normals[:, None, :]
         g = g + sample_bilinear(view.grey, pts)
-    g = g / len(strip) - view.background  # (K, S)
-    # rough centre: best box of the rod's width
+    g = g / len(strip)
+    # the local background: the profile's darker end (a lab's backdrop is not one level)
+    q = max(2, int(round(2.0 / h)))
+    base = np.minimum(np.median(g[:, :q], axis=1), np.median(g[:, -q:], axis=1))
+    g = g - base[:, None]  # (K, S)
+    # rough centre: best box of the rod's width near the model (within a half width and 3 px)
     wbox = np.maximum(np.rint(2.0 * half_width / h).astype(int), 2)
     cs = np.concatenate([np.zeros((K, 1)), np.cumsum(g, axis=1)], axis=1)
     idx = np.arange(g.shape[1])
     lo = np.clip(idx[None, :] - wbox[:, None] // 2, 0, g.shape[1])
     hi = np.clip(lo + wbox[:, None], 0, g.shape[1])
     box = (np.take_along_axis(cs, hi, 1) - np.take_along_axis(cs, lo, 1)) / np.maximum(hi - lo, 1)
-    # start at the brightest rod-wide box near the model (within a half width and 3 px)
     near = np.abs(s)[None, :] <= (half_width + 3.0)[:, None]
     c0 = np.argmax(np.where(near, box, -np.inf), axis=1)
-    fit = fit_rod_profiles(g, s, s[c0], 2.0 * half_width, view.noise / math.sqrt(len(strip)))
-    ok = fit.ok & (fit.width > 0.5 * 2 * half_width) & (fit.width < 1.6 * 2 * half_width + 2.0)
-    # the whole rod inside the profile (both edges and a blur's reach beyond them)
-    ok &= (np.abs(fit.centre) + 0.5 * fit.width + 2.0 * fit.sigma) < s[-1]
-    return fit.centre, fit.width, ok
+    noise = view.noise / math.sqrt(len(strip))
+    if precise:
+        fit = fit_rod_profiles(g, s, s[c0], 2.0 * half_width, noise, reach=4.0)
+        ok = fit.ok & (fit.width > 0.5 * 2 * half_width) & (fit.width < 1.6 * 2 * half_width + 2.0)
+        # the whole rod inside the profile (both edges and a blur's reach beyond them)
+        ok &= (np.abs(fit.centre) + 0.5 * fit.width + 2.0 * fit.sigma) < s[-1]
+        return fit.centre, fit.width, ok
+    bright = box[np.arange(K), c0] > 6.0 * noise
+    d = np.zeros_like(g)
+    d[:, 1:-1] = (g[:, 2:] - g[:, :-2]) / (2 * h)
+    reach = np.rint((half_width + 3.0) / h).astype(int)
+    left_win = (idx[None, :] >= (c0 - reach)[:, None]) & (idx[None, :] <= c0[:, None])
+    right_win = (idx[None, :] >= c0[:, None]) & (idx[None, :] <= (c0 + reach)[:, None])
+    iL = np.argmax(np.where(left_win, d, -np.inf), axis=1)
+    iR = np.argmin(np.where(right_win, d, np.inf), axis=1)
+    rows = np.arange(K)
+    # sub-pixel edge: centroid of the gradient magnitude in a window of +-EDGE_HALF px,
+    # re-centred on the centroid itself (twice, with fractional end weights): the window then
+    # sits symmetrically on the edge wherever the samples fall (no "window pull")
+    m = int(math.ceil(EDGE_HALF / h)) + 2
+    offs = np.arange(-m, m + 1)
+    n_samples = g.shape[1]
+
+    def centroid(i, sign):
+        j = np.clip(i[:, None] + offs[None, :], 0, n_samples - 1)
+        val = np.maximum(sign * d[rows[:, None], j], 0.0)
+        c = i.astype(float)
+        for _ in range(3):
+            wgt = np.clip(EDGE_HALF / h + 0.5 - np.abs(j - c[:, None]), 0.0, 1.0) * val
+            c = (wgt * j).sum(axis=1) / np.maximum(wgt.sum(axis=1), 1e-12)
+        return c * h - n_s * h, sign * d[rows, i]
+
+    sL, gL = centroid(iL, 1.0)
+    sR, gR = centroid(iR, -1.0)
+    width = sR - sL
+    grad_min = 4.0 * view.noise / h
+    ok = (
+        bright
+        & (gL > grad_min) & (gR > grad_min)
+        & (width > 0.5 * 2 * half_width) & (width < 1.6 * 2 * half_width + 2.0)
+        & (iL > 1) & (iR < g.shape[1] - 2)
+    )
+    return 0.5 * (sL + sR), width, ok
 
 
 # --- residuals ---------------------------------------------------------------------------------
@@ -296,20 +342,88 @@ class FineResiduals:
     width: np.ndarray  # (N,) observed width [px]
 
 
-def fine_residuals(mv: ModelView, obs: Observation, sel: NodeSelection, *, window: float) -> FineResiduals:
+PRECISE_EVERY = 3
+"""In a precise measurement, one node in this many has its profile fitted; the others take
+the cheap edges' offsets corrected by the fitted nodes' (the edges' bias is the shading's: it
+changes slowly along a rod, a tenth of a pixel over its length)."""
+
+
+def _precise_offsets(view: View, pix: np.ndarray, nrm: np.ndarray, hw: np.ndarray, use: np.ndarray,
+                     window: float, strip: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offsets (R, M) of the rods' observed centres at the used nodes: the profile fit at every
+    :data:`PRECISE_EVERY`-th used node of each rod, the cheap edges elsewhere, corrected by the
+    difference of the two interpolated along the rod from its fitted nodes."""
+    R, M = use.shape
+    flat = use.ravel()
+    o_c, w_c, k_c = edge_offsets(view, pix.reshape(-1, 2)[flat], nrm.reshape(-1, 2)[flat], hw.ravel()[flat], window,
+                                 strip, precise=False)
+    off = np.zeros(R * M)
+    wid = np.zeros(R * M)
+    ok = np.zeros(R * M, bool)
+    off[flat], wid[flat], ok[flat] = o_c, w_c, k_c
+    off, wid, ok = off.reshape(R, M), wid.reshape(R, M), ok.reshape(R, M)
+    pick = np.zeros((R, M), bool)
+    for r in range(R):
+        nodes = np.flatnonzero(use[r])
+        pick[r, nodes[::PRECISE_EVERY]] = True
+        if nodes.size:
+            pick[r, nodes[-1]] = True
+    pf = pick.ravel()
+    if not pf.any():
+        return off, wid, ok
+    o_p, w_p, k_p = edge_offsets(view, pix.reshape(-1, 2)[pf], nrm.reshape(-1, 2)[pf], hw.ravel()[pf], window,
+                                 strip, precise=True)
+    prec = np.full(R * M, np.nan)
+    prec[pf] = np.where(k_p, o_p, np.nan)
+    prec = prec.reshape(R, M)
+    wp = np.full(R * M, np.nan)
+    wp[pf] = w_p
+    wp = wp.reshape(R, M)
+    fallback = None
+    both = np.isfinite(prec) & ok
+    if both.any():
+        fallback = float(np.median((prec - off)[both]))
+    for r in range(R):
+        good = np.flatnonzero(np.isfinite(prec[r]) & ok[r])
+        if good.size >= 2:
+            corr = np.interp(np.arange(M), good, (prec[r] - off[r])[good])
+        elif good.size == 1:
+            corr = np.full(M, (prec[r] - off[r])[good[0]])
+        elif fallback is not None:
+            corr = np.full(M, fallback)
+        else:
+            corr = np.zeros(M)
+        off[r] = off[r] + corr
+        # the fitted nodes keep their own fit, and the width it found
+        fitted = np.isfinite(prec[r])
+        off[r, fitted] = prec[r, fitted]
+        wid[r, fitted] = wp[r, fitted]
+        ok[r] |= fitted
+    return off, wid, ok & use
+
+
+def fine_residuals(mv: ModelView, obs: Observation, sel: NodeSelection, *, window: float,
+                   precise: bool = True) -> FineResiduals:
+    """The fine stage's residuals at the model view ``mv`` (``precise``: see :func:`edge_offsets`
+    and :func:`_precise_offsets`; else the cheap edges alone)."""
     rs, oks, Js, ws = [], [], [], []
     for ci, view in enumerate(obs.views):
         pix = mv.pix[ci]
         nrm = _normals(pix)
         hw = 0.5 * mv.eq.config.rod_diameter * view.camera.fx / np.maximum(mv.depth[ci], 1e-3)
-        use = sel.use[ci].ravel()
-        off = np.zeros(use.size)
-        wid = np.zeros(use.size)
-        ok = np.zeros(use.size, bool)
-        if use.any():
-            o, w_, k = edge_offsets(view, pix.reshape(-1, 2)[use], nrm.reshape(-1, 2)[use], hw.ravel()[use], window,
-                                   mv.sampling.strip)
-            off[use], wid[use], ok[use] = o, w_, k
+        use2 = sel.use[ci]
+        use = use2.ravel()
+        if precise and use.any():
+            o, w_, k = _precise_offsets(view, pix, nrm, hw, use2, window, mv.sampling.strip)
+            off, wid, ok = o.ravel(), w_.ravel(), k.ravel()
+        else:
+            off = np.zeros(use.size)
+            wid = np.zeros(use.size)
+            ok = np.zeros(use.size, bool)
+            if use.any():
+                o, w_, k = edge_offsets(view, pix.reshape(-1, 2)[use], nrm.reshape(-1, 2)[use], hw.ravel()[use],
+                                        window, mv.sampling.strip, precise=False)
+                off[use], wid[use], ok[use] = o, w_, k
         rs.append(-off)
         oks.append(ok)
         ws.append(wid)
@@ -502,7 +616,10 @@ def fit(
     if coarse is None:
         rc, _ = coarse_residuals(mv0, obs, reverse=False)
         nodes = sum(p.shape[0] * p.shape[1] for p in mv0.pix)
-        coarse = float(np.median(rc[:nodes][rc[:nodes] > 0])) > 6.0 if np.any(rc[:nodes] > 0) else True
+        # the median node's distance to the observed rods (the mask is a rod's core: a node on
+        # the rod reads 0; gaps where the mask breaks, at the arms, the sphere, crossings, do not
+        # count unless they are the majority)
+        coarse = float(np.median(rc[:nodes])) > 6.0
     if coarse:
         t0 = time.perf_counter()
 
@@ -539,8 +656,14 @@ def fit(
     res = None
     total_nfev = 0
     converged = False
-    for outer in range(1 if reference is not None else max_outer):
-        meas = fine_residuals(anchor, obs, sel, window=win)
+    # converge on the cheap edges (their shading bias is a tenth of a pixel), then measure once
+    # more with the rod's profile fitted (:func:`edge_offsets`) and solve from there; a tared
+    # fit measures once, precisely, as its reference was measured
+    precise = reference is not None
+    n_outer = 1 if reference is not None else max_outer + 1
+    for outer in range(n_outer):
+        precise = precise or outer == n_outer - 1
+        meas = fine_residuals(anchor, obs, sel, window=win, precise=precise)
         ok = meas.ok.copy()
         off = -meas.r  # observed centre offset along the anchor normal [px]
         if reference is not None:
@@ -579,7 +702,9 @@ def fit(
         converged = res.status > 0
         anchor = new
         if moved < reanchor_px:
-            break
+            if precise:
+                break
+            precise = True
     stages.append({"stage": "fine", "nfev": total_nfev, "anchors": outer + 1, "time_s": time.perf_counter() - t0})
     if progress is not None:
         progress("fine", 0.9)

@@ -107,8 +107,8 @@ def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: floa
       scale): both sides a rod width and a half away darker than the centre by the threshold
       and by 60 % of its level, which a step (the bright side of an object's edge), a broad
       highlight and a line wider than a rod (a cable, a finger's rim) do not pass;
-    - pieces at least ``min_length_px`` long (connected components' extent): screw heads, the
-      weave's bright spots and specks of noise are shorter.
+    - pieces at least ``min_length_px`` long (a window of that size holds half of such a line
+      at least): screw heads, the weave's bright spots and specks of noise are shorter.
 
     The threshold is 6 times the top-hat's robust spread over the image (the backdrop's
     texture and the noise together), at least 5 noise sigmas. Hand-written from OpenCV's
@@ -117,42 +117,43 @@ def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: floa
     img = small.astype(np.float32, copy=False)
     k = int(2 * round(1.5 * max(rod_px, 1.0)) + 1)
     opened = cv2.morphologyEx(img, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    top = img - opened
+    top = cv2.subtract(img, opened)
     sig = max(0.45 * rod_px, 0.7)
     blurred = cv2.GaussianBlur(top, (0, 0), sig)
-    dxx = cv2.Sobel(blurred, cv2.CV_32F, 2, 0, ksize=3)
-    dyy = cv2.Sobel(blurred, cv2.CV_32F, 0, 2, ksize=3)
-    dxy = cv2.Sobel(blurred, cv2.CV_32F, 1, 1, ksize=3)
+    sub = top[::2, ::2]
+    spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
+    thr = max(6.0 * spread, 5.0 * noise, 2.0)
+    # the curvature and the side test only where the top-hat is bright (a few % of the pixels)
+    ys, xs = np.nonzero(blurred > thr)
+    mask = np.zeros(img.shape, np.uint8)
+    if xs.size == 0:
+        return mask
+    dxx = cv2.Sobel(blurred, cv2.CV_32F, 2, 0, ksize=3)[ys, xs]
+    dyy = cv2.Sobel(blurred, cv2.CV_32F, 0, 2, ksize=3)[ys, xs]
+    dxy = cv2.Sobel(blurred, cv2.CV_32F, 1, 1, ksize=3)[ys, xs]
     half_diff = np.sqrt(0.25 * (dxx - dyy) ** 2 + dxy * dxy)
     lam1 = 0.5 * (dxx + dyy) - half_diff  # the most negative curvature (across a bright line)
-    # its eigenvector: the line's normal (nx, ny)
-    nx = dxy
-    ny = lam1 - dxx
+    nx, ny = dxy, lam1 - dxx  # its eigenvector: the line's normal
     flat = (np.abs(nx) + np.abs(ny)) < 1e-12
     nx = np.where(flat, 1.0, nx)
     ny = np.where(flat, 0.0, ny)
     norm = np.sqrt(nx * nx + ny * ny)
-    nx /= norm
-    ny /= norm
     d = 1.5 * max(1.0, rod_px) + 0.5
-    h, w = img.shape
-    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    side = np.maximum(
-        cv2.remap(blurred, gx + d * nx, gy + d * ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT),
-        cv2.remap(blurred, gx - d * nx, gy - d * ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT))
-    ridge = blurred - side
-    sub = top[::2, ::2]
-    spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
-    thr = max(6.0 * spread, 5.0 * noise, 2.0)
+    px = np.column_stack([xs, ys]).astype(np.float64)
+    step = d * np.column_stack([nx / norm, ny / norm])
+    side = np.maximum(sample_bilinear(blurred, px + step), sample_bilinear(blurred, px - step))
+    centre = blurred[ys, xs]
+    ridge = centre - side
     # a rod's sides are dark a rod width and a half away; a cable or a finger's rim is still bright there
-    mask = ((ridge > thr) & (lam1 < 0) & (top > thr) & (ridge > 0.6 * blurred)).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    if n <= 1:
-        return mask
-    extent = np.hypot(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT])
-    keep = extent >= min_length_px
-    keep[0] = False
-    return keep[labels].astype(np.uint8)
+    keep = (ridge > thr) & (lam1 < 0) & (top[ys, xs] > thr) & (ridge > 0.6 * centre)
+    mask[ys[keep], xs[keep]] = 1
+    # long pieces only: a line through a window of the minimum length fills about that length
+    # times its width; a screw head or a speck a few pixels (a box filter: connected components
+    # cost ten times more at this size)
+    L = max(3, int(round(min_length_px)) | 1)
+    count = cv2.boxFilter(mask, cv2.CV_32F, (L, L), normalize=False)
+    width = max(1.0, 0.8 * rod_px)
+    return (mask & (count >= 0.5 * L * width)).astype(np.uint8)
 
 
 def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coarse: bool = True) -> View:

@@ -20,7 +20,7 @@ background ``b0 + b1 s``:
 
 The blurred basis ``B_p(xi, rho)`` is tabulated once (a fine grid in xi, 56 blurs), so a fit is
 table look-ups: variable projection (Kaufman's Jacobian) and Levenberg-Marquardt over (c, w,
-sigma), all profiles at once (batched 3 x 3 systems), with Huber weights on the samples so a
+sigma), profile by profile in a Numba kernel (7 x 7 Cholesky, 3 x 3 steps), with Huber weights on the samples so a
 sharp specular stripe, or a bright neighbour inside the window (a screw head, another
 structure), weighs less. The model's gain and offset make the centre insensitive to the
 light's level and the background's ramp.
@@ -36,33 +36,38 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 from scipy.ndimage import gaussian_filter1d
 
-N_SHADING = 5
-"""Shading terms: 1, cos theta, sin theta, cos 2 theta, sin 2 theta."""
-_XI_STEP = 0.004
+_HARMONICS = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1))
+"""The shading terms as (k, 0) cos k theta and (k, 1) sin k theta."""
+N_SHADING = len(_HARMONICS)
+_XI_STEP = 0.01
 _XI_MAX = 8.0
 _RHO = np.geomspace(0.03, 1.5, 56)
 """Blurs of the table, as sigma over the rod's half width."""
 
 
 @lru_cache(maxsize=1)
-def _tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(value, d/dxi, d/drho) of the blurred basis, each (N_SHADING, len(_RHO), n_xi)."""
+def _tables() -> np.ndarray:
+    """The blurred basis, its d/dxi and d/drho: (len(_RHO), n_xi, 3 N_SHADING), in that order."""
     xi = np.arange(-_XI_MAX, _XI_MAX + _XI_STEP / 2, _XI_STEP)
     inside = np.abs(xi) < 1.0
     st = np.clip(xi, -1.0, 1.0)
     ct = np.sqrt(np.maximum(0.0, 1.0 - st * st))
-    base = np.stack([np.ones_like(xi), ct, st, ct * ct - st * st, 2.0 * st * ct]) * inside
+    th = np.arcsin(st)
+    base = np.stack([np.cos(k * th) if j == 0 else np.sin(k * th) for k, j in _HARMONICS]) * inside
     # the box's ends at sub-step positions: half weight at the step that holds xi = +-1
     edge = np.isclose(np.abs(xi), 1.0, atol=_XI_STEP / 2)
-    base[:, edge] = 0.5 * np.stack([np.ones(edge.sum()), np.zeros(edge.sum()), np.sign(xi[edge]),
-                                    -np.ones(edge.sum()), np.zeros(edge.sum())])
+    th_e = np.sign(xi[edge]) * np.pi / 2
+    base[:, edge] = 0.5 * np.stack([np.cos(k * th_e) if j == 0 else np.sin(k * th_e) for k, j in _HARMONICS])
     val = np.stack([np.stack([gaussian_filter1d(b, rho / _XI_STEP, mode="constant", truncate=6.0) for rho in _RHO])
                     for b in base])
     d_xi = np.gradient(val, _XI_STEP, axis=2)
     d_rho = np.gradient(val, _RHO, axis=1)
-    return val, d_xi, d_rho
+    # one row of 3 x N_SHADING values per (rho, xi): a look-up reads four short contiguous rows
+    packed = np.concatenate([val, d_xi, d_rho], axis=0)  # (3 nb, n_rho, n_xi)
+    return np.ascontiguousarray(np.transpose(packed, (1, 2, 0)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,57 +84,251 @@ class ProfileFit:
     ok: np.ndarray
 
 
-def _lookup(xi: np.ndarray, rho: np.ndarray):
-    """Bilinear look-up of the three tables at (xi (K, S), rho (K,)): each (K, S, N_SHADING)."""
-    val, dx, dr = _tables()
-    n_xi = val.shape[2]
-    fx = (np.clip(xi, -_XI_MAX, _XI_MAX - 1e-9) + _XI_MAX) / _XI_STEP
-    ix = np.minimum(fx.astype(np.int64), n_xi - 2)
-    tx = fx - ix
-    lr = np.interp(np.log(np.clip(rho, _RHO[0], _RHO[-1])), np.log(_RHO), np.arange(_RHO.size))
-    ir = np.minimum(lr.astype(np.int64), _RHO.size - 2)
-    tr = (lr - ir)[:, None]
-    out = []
-    for tab in (val, dx, dr):
-        t0 = tab[:, ir[:, None], ix]
-        t1 = tab[:, ir[:, None], ix + 1]
-        t2 = tab[:, ir[:, None] + 1, ix]
-        t3 = tab[:, ir[:, None] + 1, ix + 1]
-        v = (t0 * (1 - tx) + t1 * tx) * (1 - tr) + (t2 * (1 - tx) + t3 * tx) * tr
-        out.append(np.moveaxis(v, 0, -1))
-    return out
+@njit(cache=True, nogil=True, fastmath=False)
+def _model_at(g, pos, W, c, w, sig, tab, A, V, out_beta, L, dB, rhs, y):  # pragma: no cover - numba
+    """Design (S, P) at (c, w, sigma) into A and its three derivatives times the linear fit into
+    V (3, S) (Kaufman's Jacobian columns before projection); the weighted linear fit beta and
+    the Cholesky factor L of A^T W A. Returns the weighted cost, or -1 if singular."""
+    S = pos.size
+    P = A.shape[1]
+    nb = P - 2
+    n_xi = tab.shape[1]
+    half = 0.5 * w
+    rho = sig / half
+    lr = math.log(min(max(rho, _RHO_LO), _RHO_HI))
+    fr = (lr - _LOG_RHO_LO) / _LOG_RHO_STEP
+    ir = min(int(fr), tab.shape[0] - 2)
+    tr = fr - ir
+    for k in range(S):
+        xi = (pos[k] - c) / half
+        fx = (min(max(xi, -_XI_MAX), _XI_MAX - 1e-9) + _XI_MAX) / _XI_STEP
+        ix = min(int(fx), n_xi - 2)
+        tx = fx - ix
+        w00 = (1 - tx) * (1 - tr)
+        w01 = tx * (1 - tr)
+        w10 = (1 - tx) * tr
+        w11 = tx * tr
+        r00 = tab[ir, ix]
+        r01 = tab[ir, ix + 1]
+        r10 = tab[ir + 1, ix]
+        r11 = tab[ir + 1, ix + 1]
+        for p in range(nb):
+            v0 = w00 * r00[p] + w01 * r01[p] + w10 * r10[p] + w11 * r11[p]
+            x0 = w00 * r00[nb + p] + w01 * r01[nb + p] + w10 * r10[nb + p] + w11 * r11[nb + p]
+            q = 2 * nb + p
+            r0 = w00 * r00[q] + w01 * r01[q] + w10 * r10[q] + w11 * r11[q]
+            A[k, p] = v0
+            dB[0, k, p] = -x0 / half
+            dB[1, k, p] = -(x0 * xi + r0 * rho) / w
+            dB[2, k, p] = r0 / half
+        A[k, nb] = 1.0
+        A[k, nb + 1] = pos[k] / max(abs(pos[0]), 1.0)
+    # normal equations and their Cholesky factor
+    for i in range(P):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(S):
+                acc += W[k] * A[k, i] * A[k, j]
+            L[i, j] = acc
+    tr_h = 0.0
+    for i in range(P):
+        tr_h += L[i, i]
+    for i in range(P):
+        L[i, i] += 1e-9 * tr_h + 1e-300
+    for j in range(P):
+        d = L[j, j]
+        for m in range(j):
+            d -= L[j, m] * L[j, m]
+        if d <= 0.0:
+            return -1.0
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, P):
+            e = L[i, j]
+            for m in range(j):
+                e -= L[i, m] * L[j, m]
+            L[i, j] = e / L[j, j]
+    for i in range(P):
+        acc = 0.0
+        for k in range(S):
+            acc += W[k] * A[k, i] * g[k]
+        rhs[i] = acc
+    _chol_solve(L, rhs, out_beta, y)
+    cost = 0.0
+    for k in range(S):
+        m = 0.0
+        for p in range(P):
+            m += A[k, p] * out_beta[p]
+        r = g[k] - m
+        cost += W[k] * r * r
+    for q in range(3):
+        for k in range(S):
+            acc = 0.0
+            for p in range(nb):
+                acc += dB[q, k, p] * out_beta[p]
+            V[q, k] = acc
+    return cost
 
 
-def _design(s, c, w, sig, sb):
-    """Design matrix (K, S, P) at (c, w, sigma) and its three derivatives (d/dc, d/dw, d/dsigma)."""
-    half = 0.5 * w[:, None]
-    xi = (s - c[:, None]) / half
-    rho = sig / (0.5 * w)
-    B, Bx, Br = _lookup(xi, rho)
-    K, S = xi.shape
-    P = N_SHADING + 2
-    A = np.empty((K, S, P))
-    A[..., :N_SHADING] = B
-    A[..., N_SHADING] = 1.0
-    A[..., N_SHADING + 1] = sb
-    dc = np.zeros_like(A)
-    dw = np.zeros_like(A)
-    ds = np.zeros_like(A)
-    dc[..., :N_SHADING] = -Bx / half[..., None]
-    dw[..., :N_SHADING] = -(Bx * xi[..., None] + Br * rho[:, None, None]) / w[:, None, None]
-    ds[..., :N_SHADING] = Br / half[..., None]
-    return A, (dc, dw, ds)
+@njit(cache=True, nogil=True)
+def _chol_solve(L, b, out, y):  # pragma: no cover - numba
+    """Solve (L L^T) out = b; ``y`` is scratch of at least len(b)."""
+    P = b.size
+    for i in range(P):
+        acc = b[i]
+        for m in range(i):
+            acc -= L[i, m] * y[m]
+        y[i] = acc / L[i, i]
+    for i in range(P - 1, -1, -1):
+        acc = y[i]
+        for m in range(i + 1, P):
+            acc -= L[m, i] * out[m]
+        out[i] = acc / L[i, i]
 
 
-def _solve_linear(A, g, W):
-    """Weighted least squares per profile: beta (K, P), residual (K, S), (A^T W A)^-1, W A."""
-    Aw = A * W[..., None]
-    H = np.einsum("ksp,ksq->kpq", Aw, A)
-    H += 1e-9 * np.eye(H.shape[1])[None] * np.maximum(np.einsum("kii->k", H), 1e-12)[:, None, None]
-    Hinv = np.linalg.inv(H)
-    beta = np.einsum("kpq,kq->kp", Hinv, np.einsum("ksp,ks->kp", Aw, g))
-    r = g - np.einsum("ksp,kp->ks", A, beta)
-    return beta, r, Hinv, Aw
+@njit(cache=True, nogil=True, parallel=False)
+def _fit_all(G, pos, lo, hi, c0, w0, noise, sigma0, free_sigma, iterations, huber, tab, out):  # pragma: no cover
+    """Levenberg-Marquardt over (c, w, sigma) (sigma held at ``sigma0[i]`` unless ``free_sigma``)
+    of every profile (row i of G, samples lo[i]:hi[i]); out (K, 6): centre, width, sigma,
+    contrast, rms, and 1 + the iterations taken (0: the design was singular)."""
+    K, S = G.shape
+    nb = tab.shape[2] // 3
+    P = nb + 2
+    W = np.ones(S)
+    A = np.empty((S, P))
+    V = np.empty((3, S))
+    L = np.zeros((P, P))
+    beta = np.empty(P)
+    A2 = np.empty((S, P))
+    V2 = np.empty((3, S))
+    L2 = np.zeros((P, P))
+    beta2 = np.empty(P)
+    dB = np.empty((3, S, max(nb, P)))
+    rhs = np.empty(P)
+    tmp = np.empty(P)
+    tmp2 = np.empty(P)
+    y = np.empty(P)
+    J = np.empty((S, 3))
+    N = np.empty((3, 3))
+    gr = np.empty(3)
+    nq = 3 if free_sigma else 2
+    for i in range(K):
+        g = G[i, lo[i]:hi[i]]
+        pi = pos[lo[i]:hi[i]]
+        S = g.size
+        W[:] = 1.0
+        c, w, sg = c0[i], w0[i], sigma0[i]
+        lam = 1e-2
+        cost = _model_at(g, pi, W, c, w, sg, tab, A, V, beta, L, dB, rhs, y)
+        if cost < 0:
+            out[i, 5] = 0.0
+            continue
+        weighted = False
+        for it in range(iterations):
+            if it == iterations - 3 and not weighted:
+                reweight = True  # the last iterations weighted whatever happened before
+            else:
+                reweight = False
+            if reweight:
+                weighted = True
+                for k in range(S):
+                    m = 0.0
+                    for p in range(P):
+                        m += A[k, p] * beta[p]
+                    r = abs(g[k] - m)
+                    W[k] = min(1.0, huber * noise / max(r, 1e-12))
+                cost = _model_at(g, pi, W, c, w, sg, tab, A, V, beta, L, dB, rhs, y)
+                if cost < 0:
+                    break
+                lam = 1e-2
+            # Kaufman: J_q = -(V_q - A (A^T W A)^-1 A^T W V_q)
+            for q in range(nq):
+                for p in range(P):
+                    acc = 0.0
+                    for k in range(S):
+                        acc += W[k] * A[k, p] * V[q, k]
+                    tmp2[p] = acc
+                _chol_solve(L, tmp2, tmp, y)
+                for k in range(S):
+                    m = 0.0
+                    for p in range(P):
+                        m += A[k, p] * tmp[p]
+                    J[k, q] = -(V[q, k] - m)
+            N[:, :] = 0.0
+            gr[:] = 0.0
+            for k in range(S):
+                m = 0.0
+                for p in range(P):
+                    m += A[k, p] * beta[p]
+                r = g[k] - m
+                for a in range(nq):
+                    gr[a] += W[k] * J[k, a] * r
+                    for b in range(nq):
+                        N[a, b] += W[k] * J[k, a] * J[k, b]
+            if nq == 2:
+                N[2, 2] = 1.0
+            for a in range(nq):
+                N[a, a] += lam * N[a, a] + 1e-12
+            s0, s1, s2 = _solve3(N, gr)
+            if abs(s0) < 2e-3 and abs(s1) < 4e-3 and abs(s2) < 4e-3:
+                if weighted:
+                    out[i, 5] = 1.0 + it  # converged: the next step would move nothing that matters
+                    break
+                # converged unweighted: Huber weights from here (a stripe's, a neighbour's
+                # samples weigh less), computed at the fit rather than on the way to it
+                weighted = True
+                for k in range(S):
+                    m = 0.0
+                    for p in range(P):
+                        m += A[k, p] * beta[p]
+                    W[k] = min(1.0, huber * noise / max(abs(g[k] - m), 1e-12))
+                cost = _model_at(g, pi, W, c, w, sg, tab, A, V, beta, L, dB, rhs, y)
+                lam = 1e-2
+                continue
+            dc = min(max(-s0, -0.5 * w0[i]), 0.5 * w0[i])
+            cn = c + dc
+            wn = min(max(w - s1, 0.4 * w0[i]), 2.0 * w0[i])
+            sn = min(max(sg - s2, 0.25), 4.0)
+            costn = _model_at(g, pi, W, cn, wn, sn, tab, A2, V2, beta2, L2, dB, rhs, y)
+            if costn >= 0 and costn <= cost:
+                c, w, sg, cost = cn, wn, sn, costn
+                A, A2 = A2, A
+                V, V2 = V2, V
+                L, L2 = L2, L
+                beta, beta2 = beta2, beta
+                lam *= 0.3
+            else:
+                lam *= 10.0
+        sw = 0.0
+        for k in range(S):
+            sw += W[k]
+        out[i, 0] = c
+        out[i, 1] = w
+        out[i, 2] = sg
+        out[i, 3] = beta[0] + (math.pi / 4.0) * beta[1] + (1.0 / 3.0) * beta[3]
+        out[i, 4] = math.sqrt(cost / max(sw, 1e-12))
+        if out[i, 5] == 0.0:
+            out[i, 5] = 1.0 + iterations
+
+
+@njit(cache=True, nogil=True)
+def _solve3(N, b):  # pragma: no cover - numba
+    """The solution of the 3 x 3 system N x = b (Cramer's rule; N is positive definite)."""
+    a, bb, c = N[0, 0], N[0, 1], N[0, 2]
+    d, e, f = N[1, 0], N[1, 1], N[1, 2]
+    g, h, k = N[2, 0], N[2, 1], N[2, 2]
+    det = a * (e * k - f * h) - bb * (d * k - f * g) + c * (d * h - e * g)
+    if det == 0.0:
+        return 0.0, 0.0, 0.0
+    x0 = (b[0] * (e * k - f * h) - bb * (b[1] * k - f * b[2]) + c * (b[1] * h - e * b[2])) / det
+    x1 = (a * (b[1] * k - f * b[2]) - b[0] * (d * k - f * g) + c * (d * b[2] - b[1] * g)) / det
+    x2 = (a * (e * b[2] - b[1] * h) - bb * (d * b[2] - b[1] * g) + b[0] * (d * h - e * g)) / det
+    return x0, x1, x2
+
+
+_RHO_LO = float(_RHO[0])
+_RHO_HI = float(_RHO[-1])
+_LOG_RHO_LO = math.log(_RHO_LO)
+_LOG_RHO_STEP = (math.log(_RHO_HI) - math.log(_RHO_LO)) / (_RHO.size - 1)
 
 
 def fit_rod_profiles(
@@ -139,77 +338,52 @@ def fit_rod_profiles(
     width0: np.ndarray,
     noise: float,
     *,
-    sigma0: float = 1.0,
+    sigma0: float | None = None,
+    reach: float | None = None,
     iterations: int = 8,
     huber: float = 2.5,
 ) -> ProfileFit:
     """Fit the cylinder's image (module docstring) to each profile.
 
-    ``samples`` (K, S) intensities at ``positions`` (S,) along each profile [px];
-    ``centre0`` (K,), ``width0`` (K,) the start (e.g. the model's centre and projected
+    ``samples`` (K, S) intensities at ``positions`` (S,) along each profile [px], evenly
+    spaced; ``centre0`` (K,), ``width0`` (K,) the start (e.g. the model's centre and projected
     width [px]); ``noise``: the samples' noise level (their units), for the Huber scale and
-    the contrast test."""
-    g = np.asarray(samples, float)
-    K, S = g.shape
+    the contrast test. ``reach``: only the samples within half the width plus this of the
+    start are fitted (None: all). ``sigma0``: the blur, held fixed (None: the blur is fitted
+    on up to 48 of the profiles first, and their median held for all: a camera's blur is one
+    number, and the fits are a third cheaper without it)."""
+    g = np.ascontiguousarray(samples, dtype=np.float64)
+    K = g.shape[0]
     if K == 0:
         z = np.zeros(0)
         return ProfileFit(z, z, z, z, z, np.zeros(0, bool))
-    pos = np.asarray(positions, float)
-    s = np.broadcast_to(pos[None, :], (K, S))
-    c = np.asarray(centre0, float).copy()
-    w0 = np.asarray(width0, float)
-    w = w0.copy()
-    sig = np.full(K, float(sigma0))
-    sb = s / max(float(np.abs(pos).max()), 1.0)
-    W = np.ones_like(g)
-    lam = np.full(K, 1e-2)
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    c0 = np.ascontiguousarray(centre0, dtype=np.float64)
+    w0 = np.ascontiguousarray(width0, dtype=np.float64)
     scale = max(float(noise), 1e-3)
-    A, dA = _design(s, c, w, sig, sb)
-    beta, r, Hinv, Aw = _solve_linear(A, g, W)
-    cost = np.sum(W * r * r, axis=1)
-    for it in range(iterations):
-        if it == 2 or it == 4:  # Huber weights once near (a stripe, a neighbour's pixels weigh less)
-            W = np.minimum(1.0, huber * scale / np.maximum(np.abs(r), 1e-12))
-            beta, r, Hinv, Aw = _solve_linear(A, g, W)
-            cost = np.sum(W * r * r, axis=1)
-        # Kaufman's Jacobian of the projected residual: -(I - A H^-1 A^T W) dA beta
-        J = np.empty((K, S, 3))
-        for k, d in enumerate(dA):
-            v = np.einsum("ksp,kp->ks", d, beta)
-            proj = np.einsum("ksp,kp->ks", A, np.einsum("kpq,kq->kp", Hinv, np.einsum("ksp,ks->kp", Aw, v)))
-            J[..., k] = -(v - proj)
-        JW = J * W[..., None]
-        N = np.einsum("ksi,ksj->kij", JW, J)
-        grad = np.einsum("ksi,ks->ki", JW, r)
-        diag = np.einsum("kii->ki", N)
-        N_damped = N + (lam[:, None] * diag + 1e-12)[:, :, None] * np.eye(3)[None]
-        step = -np.linalg.solve(N_damped, grad[..., None])[..., 0]
-        step[:, 0] = np.clip(step[:, 0], -0.5 * w0, 0.5 * w0)
-        c_new = c + step[:, 0]
-        w_new = np.clip(w + step[:, 1], 0.4 * w0, 2.0 * w0)
-        s_new = np.clip(sig + step[:, 2], 0.25, 4.0)
-        A_n, dA_n = _design(s, c_new, w_new, s_new, sb)
-        beta_n, r_n, Hinv_n, Aw_n = _solve_linear(A_n, g, W)
-        cost_n = np.sum(W * r_n * r_n, axis=1)
-        better = cost_n <= cost
-        lam = np.where(better, lam * 0.3, lam * 10.0)
-        c, w, sig = (np.where(better, new, old) for new, old in ((c_new, c), (w_new, w), (s_new, sig)))
-        b3 = better[:, None, None]
-        A = np.where(b3, A_n, A)
-        dA = tuple(np.where(b3, dn, do) for dn, do in zip(dA_n, dA))
-        beta = np.where(better[:, None], beta_n, beta)
-        r = np.where(better[:, None], r_n, r)
-        Hinv = np.where(b3, Hinv_n, Hinv)
-        Aw = np.where(b3, Aw_n, Aw)
-        cost = np.where(better, cost_n, cost)
-    # the rod's mean radiance above the background: the shading terms' mean over the width
-    # (the mean of 1, cos, sin, cos 2, sin 2 theta over u = sin theta in [-1, 1])
-    contrast = beta[:, 0] + (math.pi / 4.0) * beta[:, 1] + (1.0 / 3.0) * beta[:, 3]
-    rms = np.sqrt(np.sum(W * r * r, axis=1) / np.maximum(W.sum(axis=1), 1e-12))
+    step = float(pos[1] - pos[0]) if pos.size > 1 else 1.0
+    if reach is None:
+        lo = np.zeros(K, np.int64)
+        hi = np.full(K, pos.size, np.int64)
+    else:
+        r = 0.5 * w0 + float(reach)
+        lo = np.clip(np.floor((c0 - r - pos[0]) / step).astype(np.int64), 0, pos.size - 2)
+        hi = np.clip(np.ceil((c0 + r - pos[0]) / step).astype(np.int64) + 1, lo + 2, pos.size)
+    tab = _tables()
+    if sigma0 is None:
+        pick = np.linspace(0, K - 1, min(K, 48)).astype(np.int64)
+        trial = np.zeros((pick.size, 6))
+        _fit_all(g[pick], pos, lo[pick], hi[pick], c0[pick], w0[pick], scale, np.ones(pick.size), True,
+                 int(iterations), float(huber), tab, trial)
+        good = (trial[:, 5] > 0) & (trial[:, 2] > 0.26) & (trial[:, 2] < 3.9)
+        sigma0 = float(np.median(trial[good, 2])) if good.any() else 1.0
+    out = np.zeros((K, 6))
+    _fit_all(g, pos, lo, hi, c0, w0, scale, np.full(K, float(sigma0)), False, int(iterations), float(huber),
+             tab, out)
+    c, w, sig, contrast, rms, done = out.T
     ok = (
-        np.isfinite(c) & (np.abs(c - centre0) < 0.75 * w0 + 3.0)
+        (done > 0) & np.isfinite(c) & (np.abs(c - c0) < 0.75 * w0 + 3.0)
         & (w > 0.5 * w0) & (w < 1.7 * w0 + 1.0)
-        & (sig > 0.26) & (sig < 3.9)
         & (contrast > 4.0 * scale)
     )
     return ProfileFit(centre=c, width=w, sigma=sig, contrast=contrast, rms=rms, ok=ok)
