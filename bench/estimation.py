@@ -13,6 +13,7 @@ Cases (``--case NAME``, repeatable; default all):
 - ``global-matte``: the same with the twin's second image formation ("matte": other blur,
   no specular stripe, flat sphere, other background level and noise), calibration included;
 - ``coverage``: whether the 95 % intervals are honest (below);
+- ``lab``: the estimators on lab scenes, the clean twin beside (``bench/estimation_lab.py``);
 - ``failures``: cases that must be reported unreliable, counted (goal 0 reliable): a
   calibration file of other cameras, a rod masked out in one view, a foreign object (a
   hand-sized bright blob) across the rods, force estimated at joints 3 deg off, a loaded
@@ -66,7 +67,7 @@ from model.imaging.camera import with_pose
 from model.imaging.render import scene_from_equilibrium
 from model.imaging.twin import make_twin, render_radiance, twin_equilibrium, twin_images
 
-CASES = ("paper", "global", "global-matte", "coverage", "failures")
+CASES = ("paper", "global", "global-matte", "coverage", "failures", "lab")
 
 G = 9.81
 MASSES_G = (9.2, 15.0, 20.0, 30.0, 40.0, 50.0, 64.5)
@@ -708,6 +709,10 @@ def run(args) -> dict[str, Any]:
         runs = [run_failures(s, quick=quick, log=log, cache=cache) for s in (seeds[:1] if quick else seeds[:2])]
         result["failures"] = {"summary": _merge_failures(runs), "runs": runs}
         log(f"failures: {json.dumps(result['failures']['summary'])}")
+    if "lab" in cases:
+        from bench.estimation_lab import run_case
+
+        result["lab"] = run_case(quick=quick, seed0=base, log=log)
     result["time_s"] = time.perf_counter() - t0
     result["targets"] = {"joints_paper_mean_deg": 1.6, "joints_geom_mean_deg": 0.3, "joints_geom_max_deg": 1.0,
                          "joints_geom_frame_s": 0.040, "force_mi_mean_fz_n": 0.020, "force_geom_mean_fz_n": 0.010,

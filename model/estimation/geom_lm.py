@@ -21,6 +21,7 @@ from ..mechanics.config import RobotConfig
 from ..errors import InvalidRequest, NotConverged
 from ..mechanics.solver import Equilibrium, solve
 from . import geometric as geo
+from .camera_motion import MOVED_SHIFT_PX, apparent_motion_note, camera_motion_test, image_shift, moved_cameras
 from .observe import Observation
 from .results import Cancelled, ForceEstimate, JointEstimate
 from . import uncertainty as unc
@@ -88,6 +89,14 @@ class GeomOptions:
     """Margin around the model's parts for the foreign-object test [m at the robot]."""
     foreign_band_m: float = 0.015
     """The foreign-object test looks within this distance of the model's rods [m]."""
+    calibrated: bool | None = None
+    """Whether the model and the cameras were calibrated together (its errors then small):
+    a camera's motion of 0.07 deg is a knock; uncalibrated, only beyond 0.35 deg (the design
+    spread looks like 0.3 deg). None: when ``model_uncertainty`` is given or the configuration
+    has calibrated offsets."""
+    check_camera_motion: bool = True
+    """Flag a camera moved after its calibration (joints: :func:`.camera_motion.camera_motion_test`)
+    or since the unloaded reference (a tared force: :func:`.camera_motion.image_shift`)."""
 
 
 def _near_parts(eq: Equilibrium, cam: Camera, pixels: np.ndarray, margin: float = 6.0) -> np.ndarray:
@@ -282,6 +291,15 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
     except geo.Stopped:
         raise Cancelled("joint estimation stopped on request") from None
     reasons, notes = _reliability(fit, obs, opts, absolute=True)
+    motion = camera_motion_test(fit, obs, config, opts.huber_px) if opts.check_camera_motion else None
+    calibrated = opts.calibrated if opts.calibrated is not None else (
+        opts.model_uncertainty is not None or config.calibrated)
+    for m in moved_cameras(motion, calibrated=calibrated):
+        reasons.insert(0, f"camera {m['camera']!r} moved after its calibration (its image by about "
+                          f"{math.degrees(m['angle_rad']):.2f} deg): register it again")
+    note = apparent_motion_note(motion, calibrated=calibrated)
+    if note is not None:
+        notes.append(note)
     load = _load_test(fit, obs, config, opts) if not reasons else None
     if load is not None and load["rms_ratio"] < opts.max_load_rms_ratio \
             and np.linalg.norm(load["force_n"]) >= opts.min_load_n:
@@ -319,6 +337,7 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
         details={"stages": fit.stages, "nodes": fit.selection.counts if fit.selection else {},
                  "inflation": fit.inflation, "coverage": fit.coverage,
                  "tolerance": None if tol is None else (q, tol, gain), "load_test": load,
+                 "camera_motion": motion,
                  "covariance_noise": cov_noise, "covariance_model": tol, "model_gain": gain},
     )
 
@@ -396,6 +415,16 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
         raise Cancelled("force estimation stopped on request") from None
     reasons, notes = _reliability(fit, obs, opts, absolute=ref is None, chamfer=ref is None)
     details = {}
+    if ref is not None and opts.check_camera_motion:
+        shifts_px = _moved_since_reference(reference, obs, config)
+        details["camera_shift_px"] = shifts_px
+        for view in obs.views:
+            du, dv, roll = shifts_px[view.camera.name]
+            # the roll's largest displacement: at the image's corner
+            moved = max(math.hypot(du, dv), abs(roll) * 0.5 * math.hypot(view.camera.width, view.camera.height))
+            if moved > MOVED_SHIFT_PX:
+                reasons.insert(0, f"camera {view.camera.name!r} moved since the unloaded reference (its image by "
+                                  f"{moved:.1f} px): set the reference again, and register the camera")
     if ref is None and not free_joints and fit.eq is not None:  # (also when other checks failed: the likely cause)
         shift = _joint_shift(fit, obs, config, params, opts, sampling, window, should_stop)
         details["joint_shift_deg"] = None if shift is None else shift.tolist()
@@ -628,6 +657,20 @@ def _joint_shift(fit: geo.FitResult, obs: Observation, config: RobotConfig, para
     return np.degrees(np.asarray(both.x[:3]) - params.full(fit.x)[:3])
 
 
+def _moved_since_reference(reference: JointEstimate, obs: Observation, config: RobotConfig) -> dict:
+    """Per camera, the room's motion (du, dv [px], roll [rad]) between the reference's images and
+    ``obs`` (:func:`.camera_motion.image_shift`, the rods' band left out)."""
+    ref_obs = reference.tare["obs"]
+    eq = reference.equilibrium
+    out = {}
+    for vr, v in zip(ref_obs.views, obs.views):
+        cam = vr.camera
+        rods = np.stack([cam.project(np.asarray(r)) for r in np.asarray(eq.rod_points)])
+        reach = 0.02 * cam.fx / max(float(np.median(cam.depth(np.asarray(eq.rod_points).reshape(-1, 3)))), 1e-3)
+        out[cam.name] = image_shift(vr, v, rods, reach)
+    return out
+
+
 def _tare(reference: JointEstimate, config: RobotConfig, sampling, window: float):
     """Node selection and fine residuals of the unloaded reference at its joints (cached)."""
     tare = reference.tare
@@ -642,5 +685,6 @@ def _tare(reference: JointEstimate, config: RobotConfig, sampling, window: float
         if mv is None:
             raise InvalidRequest("reference: the model has no equilibrium at the reference joints")
         sel = geo.select_nodes(mv, obs, window=window)
-        tare["cache"][key] = (sel, geo.fine_residuals(mv, obs, sel, window=window))
+        sigmas = geo.blur_sigmas(mv, obs, sel, window=window)  # held by the measurements tared on it
+        tare["cache"][key] = (sel, geo.fine_residuals(mv, obs, sel, window=window, sigmas=sigmas))
     return tare["cache"][key]

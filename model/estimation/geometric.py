@@ -248,7 +248,8 @@ def select_nodes(mv: ModelView, obs: Observation, *, window: float, skip_ends: i
 
 def edge_offsets(view: View, pix: np.ndarray, normals: np.ndarray, half_width: np.ndarray,
                  window: float, strip: tuple[float, ...] = (0.0,), *,
-                 precise: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 precise: bool = True, sigma: float | None = None,
+                 free_sigma: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Observed rod centre along each node's normal.
 
     ``pix`` (K, 2), ``normals`` (K, 2), ``half_width`` (K,) model half widths [px].
@@ -256,6 +257,8 @@ def edge_offsets(view: View, pix: np.ndarray, normals: np.ndarray, half_width: n
     shading, blur and a background ramp; free of the shading's bias, 20 to 40 us a node);
     else the midpoint of the two edges' gradient centroids (a few us a node, biased towards
     the lit side by 0.1 to 0.3 px: good enough to converge on, not to measure with).
+    ``sigma``: the blur the precise fit holds (None: the median of free fits on a few of the
+    profiles; :func:`blur_sigmas` measures it once per fit); ``free_sigma``: fitted per profile.
     Returns (offset (K,) [px] of the observed centre from the node along the normal,
     width (K,) [px] of the rod, ok (K,) bool).
     """
@@ -286,7 +289,10 @@ def edge_offsets(view: View, pix: np.ndarray, normals: np.ndarray, half_width: n
     c0 = np.argmax(np.where(near, box, -np.inf), axis=1)
     noise = view.noise / math.sqrt(len(strip))
     if precise:
-        fit = fit_rod_profiles(g, s, s[c0], 2.0 * half_width, noise, reach=4.0)
+        # the window about the model's node, not the rough centre: a window that jumps with the
+        # rough centre by a sample moved the fitted centre by hundredths of a pixel
+        fit = fit_rod_profiles(g, s, s[c0], 2.0 * half_width, noise, reach=4.0 + np.abs(s[c0]),
+                               window_centre=np.zeros(K), sigma0=sigma, free_sigma=free_sigma)
         ok = fit.ok & (fit.width > 0.5 * 2 * half_width) & (fit.width < 1.6 * 2 * half_width + 2.0)
         # the whole rod inside the profile (both edges and a blur's reach beyond them)
         ok &= (np.abs(fit.centre) + 0.5 * fit.width + 2.0 * fit.sigma) < s[-1]
@@ -340,6 +346,7 @@ class FineResiduals:
     ok: np.ndarray  # (N,) bool
     J: np.ndarray | None  # (N, n_free)
     width: np.ndarray  # (N,) observed width [px]
+    sigmas: tuple = ()  # per camera, the blur the precise measurement held [px] (None: not measured)
 
 
 PRECISE_EVERY = 3
@@ -349,7 +356,7 @@ changes slowly along a rod, a tenth of a pixel over its length)."""
 
 
 def _precise_offsets(view: View, pix: np.ndarray, nrm: np.ndarray, hw: np.ndarray, use: np.ndarray,
-                     window: float, strip: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     window: float, strip: tuple[float, ...], sigma: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Offsets (R, M) of the rods' observed centres at the used nodes: the profile fit at every
     :data:`PRECISE_EVERY`-th used node of each rod, the cheap edges elsewhere, corrected by the
     difference of the two interpolated along the rod from its fitted nodes."""
@@ -372,7 +379,7 @@ def _precise_offsets(view: View, pix: np.ndarray, nrm: np.ndarray, hw: np.ndarra
     if not pf.any():
         return off, wid, ok
     o_p, w_p, k_p = edge_offsets(view, pix.reshape(-1, 2)[pf], nrm.reshape(-1, 2)[pf], hw.ravel()[pf], window,
-                                 strip, precise=True)
+                                 strip, precise=True, sigma=sigma)
     prec = np.full(R * M, np.nan)
     prec[pf] = np.where(k_p, o_p, np.nan)
     prec = prec.reshape(R, M)
@@ -402,19 +409,65 @@ def _precise_offsets(view: View, pix: np.ndarray, nrm: np.ndarray, hw: np.ndarra
     return off, wid, ok & use
 
 
-def fine_residuals(mv: ModelView, obs: Observation, sel: NodeSelection, *, window: float,
-                   precise: bool = True) -> FineResiduals:
-    """The fine stage's residuals at the model view ``mv`` (``precise``: see :func:`edge_offsets`
-    and :func:`_precise_offsets`; else the cheap edges alone)."""
-    rs, oks, Js, ws = [], [], [], []
+BLUR_NODES = 64
+"""Nodes per camera on which :func:`blur_sigmas` fits the blur."""
+
+
+def blur_sigmas(mv: ModelView, obs: Observation, sel: NodeSelection, *, window: float) -> tuple:
+    """Per camera, the optics' blur sigma [px]: the median of the blur fitted freely across the
+    rod at :data:`BLUR_NODES` of the used nodes (the model converged on the cheap edges, so the
+    profiles are across the rods). One number per camera and fit, held by every precise
+    measurement of it and of a force tared on it: fitted anew each time the model moved, it
+    made a shaded rod's centre jitter by a few hundredths of a pixel. None: too few fits."""
+    out = []
     for ci, view in enumerate(obs.views):
+        pix = mv.pix[ci].reshape(-1, 2)
+        use = np.flatnonzero(sel.use[ci].ravel())
+        if use.size < 8:
+            out.append(None)
+            continue
+        pick = use[np.linspace(0, use.size - 1, min(use.size, BLUR_NODES)).astype(np.int64)]
+        nrm = _normals(mv.pix[ci]).reshape(-1, 2)
+        hw = (0.5 * mv.eq.config.rod_diameter * view.camera.fx / np.maximum(mv.depth[ci], 1e-3)).ravel()
+        _, _, ok, sig = _profile_blur(view, pix[pick], nrm[pick], hw[pick], window, mv.sampling.strip)
+        good = ok & (sig > 0.26) & (sig < 3.9)
+        out.append(float(np.median(sig[good])) if good.sum() >= 8 else None)
+    return tuple(out)
+
+
+def _profile_blur(view, pix, nrm, hw, window, strip):
+    from .profiles import fit_rod_profiles as _fit  # (the same fit, the blur free)
+
+    h = PROFILE_STEP
+    n_s = int(math.ceil(window / h))
+    s = np.arange(-n_s, n_s + 1) * h
+    tang = np.stack([nrm[:, 1], -nrm[:, 0]], axis=-1)
+    g = 0.0
+    for o in strip:
+        g = g + sample_bilinear(view.grey, (pix + o * tang)[:, None, :] + s[None, :, None] * nrm[:, None, :])
+    g = g / len(strip)
+    q = max(2, int(round(2.0 / h)))
+    g = g - np.minimum(np.median(g[:, :q], axis=1), np.median(g[:, -q:], axis=1))[:, None]
+    fit = _fit(g, s, np.zeros(len(pix)), 2.0 * hw, view.noise / math.sqrt(len(strip)), reach=4.0, free_sigma=True)
+    return fit.centre, fit.width, fit.ok, fit.sigma
+
+
+def fine_residuals(mv: ModelView, obs: Observation, sel: NodeSelection, *, window: float,
+                   precise: bool = True, sigmas=None) -> FineResiduals:
+    """The fine stage's residuals at the model view ``mv`` (``precise``: see :func:`edge_offsets`
+    and :func:`_precise_offsets`; else the cheap edges alone). ``sigmas``: per camera, the blur
+    the precise fits hold (:func:`blur_sigmas`; a tared measurement takes its reference's)."""
+    rs, oks, Js, ws, used = [], [], [], [], []
+    for ci, view in enumerate(obs.views):
+        sigma = sigmas[ci] if sigmas is not None else None
+        used.append(sigma)
         pix = mv.pix[ci]
         nrm = _normals(pix)
         hw = 0.5 * mv.eq.config.rod_diameter * view.camera.fx / np.maximum(mv.depth[ci], 1e-3)
         use2 = sel.use[ci]
         use = use2.ravel()
         if precise and use.any():
-            o, w_, k = _precise_offsets(view, pix, nrm, hw, use2, window, mv.sampling.strip)
+            o, w_, k = _precise_offsets(view, pix, nrm, hw, use2, window, mv.sampling.strip, sigma)
             off, wid, ok = o.ravel(), w_.ravel(), k.ravel()
         else:
             off = np.zeros(use.size)
@@ -431,7 +484,7 @@ def fine_residuals(mv: ModelView, obs: Observation, sel: NodeSelection, *, windo
             J = np.einsum("rmi,rmik->rmk", nrm, mv.dpix[ci]).reshape(use.size, -1)
             Js.append(J)
     return FineResiduals(r=np.concatenate(rs), ok=np.concatenate(oks),
-                         J=np.concatenate(Js) if Js else None, width=np.concatenate(ws))
+                         J=np.concatenate(Js) if Js else None, width=np.concatenate(ws), sigmas=tuple(used))
 
 
 def _nearest_on_polylines(x: np.ndarray, pix: np.ndarray):
@@ -660,10 +713,13 @@ def fit(
     # more with the rod's profile fitted (:func:`edge_offsets`) and solve from there; a tared
     # fit measures once, precisely, as its reference was measured
     precise = reference is not None
+    sigmas = None
     n_outer = 1 if reference is not None else max_outer + 1
     for outer in range(n_outer):
         precise = precise or outer == n_outer - 1
-        meas = fine_residuals(anchor, obs, sel, window=win, precise=precise)
+        if precise and sigmas is None:
+            sigmas = reference.sigmas if reference is not None else blur_sigmas(anchor, obs, sel, window=win)
+        meas = fine_residuals(anchor, obs, sel, window=win, precise=precise, sigmas=sigmas)
         ok = meas.ok.copy()
         off = -meas.r  # observed centre offset along the anchor normal [px]
         if reference is not None:
@@ -713,10 +769,8 @@ def fit(
                          None, math.inf, 0.0, 0, 0.0, None, sel, 1.0, stages)
     r = lines(x)
     J = lines(x, True)
-    fr = FineResiduals(r=r if reference is not None else r, ok=ok, J=J, width=meas.width)
-    if reference is None:
-        # residuals as measured at the final state (a later tare measures its own lines)
-        fr = FineResiduals(r=r, ok=ok, J=J, width=meas.width)
+    # the residuals as measured at the final state (a later tare measures its own lines)
+    fr = FineResiduals(r=r, ok=ok, J=J, width=meas.width, sigmas=meas.sigmas)
     n_ok = int(ok.sum())
     rok = r[ok]
     layout = (len(obs.views), 3, mv.pix[0].shape[1])

@@ -63,6 +63,7 @@ class View:
     else), for the check of foreign objects."""
 
 
+
 @dataclass(frozen=True, eq=False)
 class Observation:
     """Preprocessed images of all cameras, ready for the estimators."""
@@ -198,6 +199,7 @@ def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coa
     thin = rod_mask(small, ROD_DIAMETER * px_per_m, noise / COARSE, MIN_ROD_PIECE_M * px_per_m)
     if thin.sum() < 10:
         raise InvalidRequest(f"{where}: no rod found in the image")
+
     dt = cv2.distanceTransform((1 - thin).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
     dt = dt.astype(np.float32) * COARSE
     gx = cv2.Sobel(dt, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / (8.0 * COARSE))

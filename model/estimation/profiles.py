@@ -45,6 +45,11 @@ N_SHADING = len(_HARMONICS)
 _XI_STEP = 0.01
 _XI_MAX = 8.0
 _RHO = np.geomspace(0.03, 1.5, 56)
+WIDTH_FREEDOM = 0.05
+"""How far the fitted width may leave the model's [relative]: the model knows the rod's
+diameter (1 %) and its distance; free, the width traded against the shading's odd terms
+(which brighten one edge and darken the other, as a shift does) and the centre jittered by
+hundredths of a pixel with the samples' phase."""
 """Blurs of the table, as sigma over the rod's half width."""
 
 
@@ -217,6 +222,14 @@ def _fit_all(G, pos, lo, hi, c0, w0, noise, sigma0, free_sigma, iterations, hube
         S = g.size
         W[:] = 1.0
         c, w, sg = c0[i], w0[i], sigma0[i]
+        gmax = -1e300
+        gmin = 1e300
+        for k in range(S):
+            gmax = max(gmax, g[k])
+            gmin = min(gmin, g[k])
+        # the Huber scale: the noise, or 2 % of the rod's contrast where the image is cleaner than
+        # the model is exact (its shading is a few % off a real rod's: not outliers)
+        hs = huber * max(noise, 0.02 * (gmax - gmin))
         lam = 1e-2
         cost = _model_at(g, pi, W, c, w, sg, tab, A, V, beta, L, dB, rhs, y)
         if cost < 0:
@@ -235,7 +248,7 @@ def _fit_all(G, pos, lo, hi, c0, w0, noise, sigma0, free_sigma, iterations, hube
                     for p in range(P):
                         m += A[k, p] * beta[p]
                     r = abs(g[k] - m)
-                    W[k] = min(1.0, huber * noise / max(r, 1e-12))
+                    W[k] = min(1.0, hs / max(r, 1e-12))
                 cost = _model_at(g, pi, W, c, w, sg, tab, A, V, beta, L, dB, rhs, y)
                 if cost < 0:
                     break
@@ -280,13 +293,13 @@ def _fit_all(G, pos, lo, hi, c0, w0, noise, sigma0, free_sigma, iterations, hube
                     m = 0.0
                     for p in range(P):
                         m += A[k, p] * beta[p]
-                    W[k] = min(1.0, huber * noise / max(abs(g[k] - m), 1e-12))
+                    W[k] = min(1.0, hs / max(abs(g[k] - m), 1e-12))
                 cost = _model_at(g, pi, W, c, w, sg, tab, A, V, beta, L, dB, rhs, y)
                 lam = 1e-2
                 continue
             dc = min(max(-s0, -0.5 * w0[i]), 0.5 * w0[i])
             cn = c + dc
-            wn = min(max(w - s1, 0.4 * w0[i]), 2.0 * w0[i])
+            wn = min(max(w - s1, (1.0 - WIDTH_FREEDOM) * w0[i]), (1.0 + WIDTH_FREEDOM) * w0[i])
             sn = min(max(sg - s2, 0.25), 4.0)
             costn = _model_at(g, pi, W, cn, wn, sn, tab, A2, V2, beta2, L2, dB, rhs, y)
             if costn >= 0 and costn <= cost:
@@ -339,7 +352,9 @@ def fit_rod_profiles(
     noise: float,
     *,
     sigma0: float | None = None,
-    reach: float | None = None,
+    reach: float | np.ndarray | None = None,
+    window_centre: np.ndarray | None = None,
+    free_sigma: bool = False,
     iterations: int = 8,
     huber: float = 2.5,
 ) -> ProfileFit:
@@ -349,9 +364,10 @@ def fit_rod_profiles(
     spaced; ``centre0`` (K,), ``width0`` (K,) the start (e.g. the model's centre and projected
     width [px]); ``noise``: the samples' noise level (their units), for the Huber scale and
     the contrast test. ``reach``: only the samples within half the width plus this of the
-    start are fitted (None: all). ``sigma0``: the blur, held fixed (None: the blur is fitted
+    start (or of ``window_centre`` (K,)) are fitted (None: all). ``sigma0``: the blur, held fixed (None: the blur is fitted
     on up to 48 of the profiles first, and their median held for all: a camera's blur is one
-    number, and the fits are a third cheaper without it)."""
+    number, and the fits are a third cheaper without it); ``free_sigma``: fitted per profile
+    from ``sigma0`` (or 1 px) instead."""
     g = np.ascontiguousarray(samples, dtype=np.float64)
     K = g.shape[0]
     if K == 0:
@@ -366,10 +382,16 @@ def fit_rod_profiles(
         lo = np.zeros(K, np.int64)
         hi = np.full(K, pos.size, np.int64)
     else:
-        r = 0.5 * w0 + float(reach)
-        lo = np.clip(np.floor((c0 - r - pos[0]) / step).astype(np.int64), 0, pos.size - 2)
-        hi = np.clip(np.ceil((c0 + r - pos[0]) / step).astype(np.int64) + 1, lo + 2, pos.size)
+        r = 0.5 * w0 + np.asarray(reach, float)
+        mid = c0 if window_centre is None else np.asarray(window_centre, float)
+        lo = np.clip(np.floor((mid - r - pos[0]) / step).astype(np.int64), 0, pos.size - 2)
+        hi = np.clip(np.ceil((mid + r - pos[0]) / step).astype(np.int64) + 1, lo + 2, pos.size)
     tab = _tables()
+    if free_sigma:
+        out = np.zeros((K, 6))
+        _fit_all(g, pos, lo, hi, c0, w0, scale, np.full(K, float(sigma0 or 1.0)), True, int(iterations),
+                 float(huber), tab, out)
+        return _result(out, c0, w0, scale)
     if sigma0 is None:
         pick = np.linspace(0, K - 1, min(K, 48)).astype(np.int64)
         trial = np.zeros((pick.size, 6))
@@ -380,10 +402,16 @@ def fit_rod_profiles(
     out = np.zeros((K, 6))
     _fit_all(g, pos, lo, hi, c0, w0, scale, np.full(K, float(sigma0)), False, int(iterations), float(huber),
              tab, out)
+    return _result(out, c0, w0, scale)
+
+
+def _result(out: np.ndarray, c0: np.ndarray, w0: np.ndarray, scale: float) -> ProfileFit:
     c, w, sig, contrast, rms, done = out.T
     ok = (
         (done > 0) & np.isfinite(c) & (np.abs(c - c0) < 0.75 * w0 + 3.0)
         & (w > 0.5 * w0) & (w < 1.7 * w0 + 1.0)
         & (contrast > 4.0 * scale)
+        # a structure that is not a rod (a finger's rim, a cable's edge) fits badly
+        & (rms < 4.0 * scale + 0.15 * np.abs(contrast))
     )
     return ProfileFit(centre=c, width=w, sigma=sig, contrast=contrast, rms=rms, ok=ok)

@@ -200,7 +200,7 @@ def _cables(config, rng: np.random.Generator) -> list[Occluder]:
     return out
 
 
-def _occluder(eq, camera: Camera, rng: np.random.Generator) -> Occluder:
+def occluder_for(eq, camera: Camera, rng: np.random.Generator) -> Occluder:
     """A finger or a cable across one rod, between the rod and ``camera``."""
     rods = np.asarray(eq.rod_points)
     r = int(rng.integers(0, rods.shape[0]))
@@ -268,7 +268,7 @@ def draw_lab_scene(
     objects = _servo_parts(config, rng) + _table_objects(rng, int(rng.integers(1, 5)))
     occ = ()
     if occluder_camera is not None and occluded_equilibrium is not None:
-        occ = (_occluder(occluded_equilibrium, occluder_camera, rng),)
+        occ = (occluder_for(occluded_equilibrium, occluder_camera, rng),)
     blur = float(rng.uniform(1.0, 4.0)) if artefacts and rng.uniform() < 0.3 else 0.0
     jpeg = int(rng.integers(70, 96)) if artefacts and rng.uniform() < 0.35 else None
     rod = Material(float(rng.uniform(0.5, 0.85)), float(rng.uniform(0.3, 1.0)), float(rng.uniform(15, 60)),
@@ -419,6 +419,12 @@ def _warp_fabric(layer: CameraLayer, bumped: Camera) -> np.ndarray:
                                borderMode=cv2.BORDER_REFLECT)
 
 
+def knocked_layer(layer: CameraLayer, camera: Camera, scene: LabScene, index: int, light_dir) -> CameraLayer:
+    """The :class:`CameraLayer` of ``camera``, the camera of ``layer`` knocked (:func:`bumped_camera`):
+    the same room, its fabric warped by the knock's rotation, its parts drawn anew."""
+    return camera_layer(camera, scene, index, light_dir, fabric=_warp_fabric(layer, camera))
+
+
 def lab_layers(twin: Twin, scene: LabScene, cameras: Sequence[Camera] | None = None) -> tuple[CameraLayer, ...]:
     """Every camera's :class:`CameraLayer`; ``cameras`` (default the twin's true ones) may hold
     bumped cameras, whose fabric is the unbumped one's warped."""
@@ -427,7 +433,8 @@ def lab_layers(twin: Twin, scene: LabScene, cameras: Sequence[Camera] | None = N
         actual = cam if cameras is None else cameras[i]
         fabric = None
         if actual is not cam and not np.allclose(actual.R_cam_world, cam.R_cam_world):
-            fabric = _warp_fabric(camera_layer(cam, scene, i, opt.light_dir), actual)
+            out.append(knocked_layer(camera_layer(cam, scene, i, opt.light_dir), actual, scene, i, opt.light_dir))
+            continue
         out.append(camera_layer(actual, scene, i, opt.light_dir, fabric=fabric))
     return tuple(out)
 

@@ -140,23 +140,34 @@ def test_a_calibration_file_of_other_cameras_is_flagged(scene):
     assert not est.reliable and est.reasons, est.message
 
 
-def test_a_rod_masked_out_in_one_view_is_flagged(scene):
+def test_a_rod_hidden_in_one_view_is_a_note_and_the_rest_gives_the_joints(scene):
+    """Issue 22: what one camera lost is named (camera, rod, part of it) and the estimate uses
+    the rest: the other camera still sees that rod, and the joints come out right."""
     eq, images = scene
     masked = [_mask_rods(images[:1], HALF[:1], eq, 2)[0], images[1]]
     est = estimate_joints(masked, HALF, DEFAULT_CONFIG)
+    assert est.reliable, est.message
+    assert np.max(np.abs(np.degrees(est.q - Q_FAIL))) < 0.3
+    assert any("camera 'left'" in n and "rod 3 hidden from" in n for n in est.notes), est.notes
+
+
+def test_a_rod_hidden_in_every_view_is_flagged(scene):
+    eq, images = scene
+    est = estimate_joints(_mask_rods(images, HALF, eq, 2), HALF, DEFAULT_CONFIG)
     assert not est.reliable
-    assert any("rod 3 is seen at only" in r and "camera 'left'" in r for r in est.reasons), est.message
+    assert any("rod 3 is seen at only" in r for r in est.reasons), est.message
 
 
-def test_a_foreign_object_across_the_rods_is_flagged(scene):
+def test_a_hand_across_a_rod_is_a_note_and_the_rest_gives_the_joints(scene):
     eq, images = scene
     im = images[1].copy()
     c = HALF[1].project(np.asarray(eq.rod_points)[0, 16][None])[0]
     s = HALF[1].fx / float(HALF[1].depth(np.asarray(eq.rod_points)[0, 16]))
     cv2.ellipse(im, (int(c[0]), int(c[1])), (int(0.035 * s), int(0.022 * s)), 40.0, 0, 360, 180, -1)  # a hand
     est = estimate_joints([images[0], im], HALF, DEFAULT_CONFIG)
-    assert not est.reliable
-    assert any("camera 'right'" in r and "foreign object" in r for r in est.reasons), est.message
+    assert est.reliable, est.message
+    assert np.max(np.abs(np.degrees(est.q - Q_FAIL))) < 0.3
+    assert any(n.startswith("camera 'right': rod 1 hidden from") for n in est.notes), est.notes
 
 
 def test_force_at_joints_3_deg_off_is_flagged(twin):
