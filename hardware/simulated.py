@@ -10,7 +10,9 @@ safe region use the nominal configuration, as with the real robot.
 
 from __future__ import annotations
 
+import math
 import threading
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -36,9 +38,15 @@ class SimulatedWorld:
     mass, a push); the servo loads and the synthetic images follow them.
     """
 
-    def __init__(self, twin: Any, simulator: ServoSimulator | None, *, seed: int = 0) -> None:
+    def __init__(self, twin: Any, simulator: ServoSimulator | None, *, seed: int = 0, lab: Any = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.twin = twin
         self.simulator = simulator
+        self.lab = lab
+        """A :class:`model.imaging.lab.LabScene` the cameras see the robot in (None: the clean twin)."""
+        self._lab_layers = None
+        self._clock = clock
+        self._t0 = clock()
         self._lock = threading.Lock()
         self.force = np.zeros(3)
         self.moment = np.zeros(3)
@@ -81,12 +89,37 @@ class SimulatedWorld:
             return self._render_with_board(q, force, moment, *board)
         state = (q.tobytes(), force.tobytes(), moment.tobytes())
         means, compute = self._still.lookup(state)
+        if self.lab is not None:
+            return self._render_lab(q, force, moment, state, means, compute)
         if compute:
             means = twin_expected_images(self.twin, q, force, moment)
             self._still.keep(state, means)
         if means is None:
             return twin_images(self.twin, q, force, moment, rng=self._rng)
         return expose_expected(self.twin, means, self._rng)
+
+    LAB_LIGHT_PERIOD_S = 120.0
+    """The lab's light drifts from its first illumination to its second and back in this time."""
+
+    def lab_light(self):
+        """The lab scene's light now: its two illuminations mixed by a slow cosine in time."""
+        from model.imaging.lab import mix_lights
+
+        phase = (self._clock() - self._t0) / self.LAB_LIGHT_PERIOD_S
+        return mix_lights(self.lab.lights[0], self.lab.lights[1], 0.5 - 0.5 * math.cos(2 * math.pi * phase))
+
+    def _render_lab(self, q, force, moment, state, means, compute) -> list[np.ndarray]:
+        """The lab scene's images: its composited mean images kept while the state stands still
+        (as the clean twin's), each frame exposed under the drifting light."""
+        from model.imaging.lab import expose_lab, lab_layers, lab_mean_images
+
+        if self._lab_layers is None:
+            self._lab_layers = lab_layers(self.twin, self.lab)
+        if means is None:
+            means = lab_mean_images(self.twin, self.lab, q, force, moment, layers=self._lab_layers)
+            if compute:
+                self._still.keep(state, means)
+        return expose_lab(self.twin, self.lab, means, self.lab_light(), self._rng)
 
     # --- a printed calibration board held in the workspace (camera calibration) ------------
     def hold_board(self, board: Any, R_world_board: np.ndarray, t_world_board: np.ndarray) -> None:
@@ -180,7 +213,8 @@ def make_simulated_robot(config: Any = None, *, transport: str = "inprocess", ca
                          setup: ServoSetup | None = None, limits: SafetyLimits | None = None,
                          safe_region: SafeRegion | str | None = "model", q0: Sequence[float] = (0.0, 0.0, 0.0),
                          emulate_timing: bool = True, start: bool = True,
-                         bus_timeout: float = 0.02, clock: Callable[[], float] | None = None) -> Robot:
+                         bus_timeout: float = 0.02, clock: Callable[[], float] | None = None,
+                         scene: str = "clean") -> Robot:
     """A working simulated robot; ``robot.simulator`` is its :class:`SimulatedWorld`.
 
     - ``config``: the nominal robot configuration (default ``model.DEFAULT_CONFIG``).
@@ -198,6 +232,8 @@ def make_simulated_robot(config: Any = None, *, transport: str = "inprocess", ca
     - ``clock``: in-process only, a time source for the simulator and the driver instead of
       ``time.monotonic`` (e.g. a virtual clock that a benchmark advances; with it, answers come
       at once, as with ``emulate_timing=False``).
+    - ``scene``: what the cameras see: ``"clean"`` (the twin on black velvet) or ``"lab"`` (a
+      lab's room: :mod:`model.imaging.lab`, drawn from ``twin_seed``, its light drifting).
     """
     from model import DEFAULT_CONFIG
     from model.imaging.twin import make_twin
@@ -206,6 +242,13 @@ def make_simulated_robot(config: Any = None, *, transport: str = "inprocess", ca
     setup = setup or ServoSetup()
     limits = limits or SafetyLimits.from_config(config)
     twin = make_twin(twin_seed, nominal_config=config, perturb=perturb)
+    lab = None
+    if scene == "lab":
+        from model.imaging.lab import draw_lab_scene
+
+        lab = draw_lab_scene(twin_seed, twin.config)
+    elif scene != "clean":
+        raise ValueError(f"scene must be 'clean' or 'lab', got {scene!r}")
     closers: list[Callable[[], None]] = []
 
     if clock is not None and transport != "inprocess":
@@ -213,7 +256,7 @@ def make_simulated_robot(config: Any = None, *, transport: str = "inprocess", ca
     if transport == "inprocess":
         sim = ServoSimulator(setup, q0=q0, emulate_timing=emulate_timing and clock is None, seed=twin_seed,
                              unit_spread=perturb, **({"clock": clock} if clock is not None else {}))
-        world = SimulatedWorld(twin, sim, seed=twin_seed)
+        world = SimulatedWorld(twin, sim, seed=twin_seed, lab=lab, **({"clock": clock} if clock is not None else {}))
         if load == "model":
             sim.load = world.load_model()
         elif callable(load):
@@ -240,7 +283,7 @@ def make_simulated_robot(config: Any = None, *, transport: str = "inprocess", ca
         except Exception:
             process.stop()
             raise
-        world = SimulatedWorld(twin, None, seed=twin_seed)
+        world = SimulatedWorld(twin, None, seed=twin_seed, lab=lab)
     else:
         raise ValueError(f"transport must be 'inprocess', 'pty' or 'tcp', got {transport!r}")
 

@@ -38,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--servo-calibration", type=Path, default=None,
                    help="servo calibration JSON (trirod calibrate servos) for the force from the currents")
     p.add_argument("--twin-seed", type=int, default=None, help="seed of the simulated twin (default 0)")
+    p.add_argument("--twin-scene", choices=("clean", "lab"), default=None,
+                   help="what the simulated cameras see: the clean twin (default) or a lab's room, light and optics")
     p.add_argument("--sim-force", type=float, nargs=3, default=None, metavar=("FX", "FY", "FZ"), help="force on the simulated sphere [N], e.g. 0 0 -0.3 for a 30.6 g mass")
     p.add_argument("--camera-rate", type=float, default=None, metavar="HZ", help="live camera previews per second at most (default 3)")
     p.add_argument("--viser-port", type=int, default=None, help="loopback port of viser behind the proxy (default: any free port)")
@@ -60,6 +62,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         config_file=args.config,
         servo_calibration_file=args.servo_calibration,
         twin_seed=args.twin_seed,
+        twin_scene=args.twin_scene,
         sim_force=tuple(args.sim_force) if args.sim_force else None,
         viser_port=args.viser_port,
         camera_rate_hz=args.camera_rate,

@@ -131,6 +131,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="board of those views (default chessboard 9x6, 20 mm; charuco: the same squares with "
                         "15 mm DICT_5X5_100 markers)")
     m.add_argument("--scale", type=float, default=1.0, help="image scale (0.5: 1280 x 960)")
+    m.add_argument("--scene", choices=("clean", "lab"), default="clean",
+                   help="the twin's clean scene (default) or a lab's room, light and optics (the unloaded samples "
+                        "under the lab's first light, the loaded ones under its second)")
     m.set_defaults(func=_make)
 
     s = ds_sub.add_parser("show", help="draw the model's projection over a sample (paper Fig. 10)")
@@ -469,11 +472,21 @@ def _make(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     save_cameras(list(twin.nominal_cameras), out / "cams.json")
     (out / "twin.json").write_text(json.dumps(twin.to_dict(), indent=2) + "\n", encoding="utf-8")
+    lab = layers = None
+    if args.scene == "lab":
+        from model.imaging.lab import draw_lab_scene, lab_images, lab_layers
+
+        lab = draw_lab_scene(args.seed, twin.config)
+        layers = lab_layers(twin, lab)
     index, eq, eqs = [], None, {}
     for k, (q, f, mass_g, ref) in enumerate(plan):
         eq = twin_equilibrium(twin, q, f, moment, initial=eq if ref is None else eqs[ref])
         eqs[k] = eq
-        imgs = twin_images(twin, q, f, moment, rng=rng, equilibrium=eq)
+        if lab is not None:  # the light changes between an unloaded sample and its loaded one
+            imgs = lab_images(twin, lab, q, f, moment, rng=rng, layers=layers, equilibrium=eq,
+                              light=0 if ref is None else 1)
+        else:
+            imgs = twin_images(twin, q, f, moment, rng=rng, equilibrium=eq)
         d = out / f"{k:03d}"
         d.mkdir()
         names = []
@@ -490,6 +503,7 @@ def _make(args: argparse.Namespace) -> int:
             "rods_m": eq.rod_points.tolist(),
             "images": names,
             "twin_seed": twin.seed,
+            "scene": args.scene,
         }
         if mass_g:
             truth["mass_g"] = float(mass_g)

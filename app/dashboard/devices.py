@@ -77,10 +77,13 @@ class HardwareRobot:
 class TwinPreview:
     """Low-resolution images of the twin of ``seed``: the same true robot, smaller cameras."""
 
-    def __init__(self, seed: int, config: RobotConfig) -> None:
+    def __init__(self, seed: int, config: RobotConfig, *, lab: bool = False) -> None:
         self.seed = int(seed)
         self.config = config
+        self.lab = bool(lab)
+        """Draw the lab scene of the seed (its room at preview size, under the light given)."""
         self._twins: dict[int, object] = {}
+        self._labs: dict[int, tuple] = {}
         self._eq = None
         self._frame = 0
 
@@ -97,7 +100,8 @@ class TwinPreview:
             )
         return self._twins[width]
 
-    def render(self, q: np.ndarray, force: np.ndarray, width: int) -> list[np.ndarray]:
+    def render(self, q: np.ndarray, force: np.ndarray, width: int, light=None) -> list[np.ndarray]:
+        """The preview images; ``light``: the lab scene's light now (lab previews only)."""
         from model.imaging.twin import twin_equilibrium, twin_images
 
         twin = self._twin(width)
@@ -105,14 +109,23 @@ class TwinPreview:
         eq = twin_equilibrium(twin, q, force, initial=self._eq)
         self._eq = eq
         self._frame += 1
-        return twin_images(twin, q, force, rng=self._frame, equilibrium=eq)
+        if not self.lab:
+            return twin_images(twin, q, force, rng=self._frame, equilibrium=eq)
+        from model.imaging.lab import draw_lab_scene, lab_images, lab_layers
+
+        if width not in self._labs:
+            scene = draw_lab_scene(self.seed, twin.config)
+            self._labs[width] = (scene, lab_layers(twin, scene))
+        scene, layers = self._labs[width]
+        return lab_images(twin, scene, q, force, rng=self._frame, layers=layers, equilibrium=eq,
+                          light=light if light is not None else 0)
 
 
 # --- previews in a low-priority process ------------------------------------------------
 _PREVIEW: TwinPreview | None = None
 
 
-def _preview_init(seed: int, config: RobotConfig, niceness: int, parent: int) -> None:
+def _preview_init(seed: int, config: RobotConfig, niceness: int, parent: int, lab: bool = False) -> None:
     global _PREVIEW
     try:
         os.nice(niceness)
@@ -131,12 +144,12 @@ def _preview_init(seed: int, config: RobotConfig, niceness: int, parent: int) ->
         numba.set_num_threads(1)
     except (ImportError, ValueError):
         pass
-    _PREVIEW = TwinPreview(seed, config)
+    _PREVIEW = TwinPreview(seed, config, lab=lab)
 
 
-def _preview_render(q: np.ndarray, force: np.ndarray, width: int) -> list[np.ndarray]:
+def _preview_render(q: np.ndarray, force: np.ndarray, width: int, light=None) -> list[np.ndarray]:
     assert _PREVIEW is not None
-    return _PREVIEW.render(q, force, width)
+    return _PREVIEW.render(q, force, width, light)
 
 
 class PreviewSource:
@@ -146,24 +159,26 @@ class PreviewSource:
     the web server and the browser come first)."""
 
     def __init__(self, seed: int, config: RobotConfig, state: Callable[[], tuple[np.ndarray, np.ndarray]], *,
-                 process: bool = True, niceness: int = 10) -> None:
+                 process: bool = True, niceness: int = 10, light: Callable[[], object] | None = None) -> None:
         self._state = state
+        self._light = light  # the lab scene's light now (None: the clean twin)
         self._local: TwinPreview | None = None
         self._pool: cf.ProcessPoolExecutor | None = None
         if process:
             self._pool = cf.ProcessPoolExecutor(
                 max_workers=1, mp_context=mp.get_context("spawn"),
-                initializer=_preview_init, initargs=(int(seed), config, int(niceness), os.getpid()),
+                initializer=_preview_init, initargs=(int(seed), config, int(niceness), os.getpid(), light is not None),
             )
         else:
-            self._local = TwinPreview(seed, config)
+            self._local = TwinPreview(seed, config, lab=light is not None)
 
     def __call__(self, width: int) -> list[np.ndarray]:
         q, force = self._state()
+        light = self._light() if self._light is not None else None
         if self._pool is not None:
-            return self._pool.submit(_preview_render, np.asarray(q), np.asarray(force), int(width)).result(120)
+            return self._pool.submit(_preview_render, np.asarray(q), np.asarray(force), int(width), light).result(120)
         assert self._local is not None
-        return self._local.render(q, force, width)
+        return self._local.render(q, force, width, light)
 
     def close(self) -> None:
         if self._pool is not None:

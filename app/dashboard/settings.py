@@ -74,6 +74,9 @@ class Settings:
     """Servo calibration JSON (``trirod calibrate servos``); None: the datasheet's constants."""
     twin_seed: int = 0
     """Seed of the synthetic twin (simulated setup only)."""
+    twin_scene: str = "clean"
+    """What the simulated cameras see: "clean" (the twin on black velvet) or "lab" (a lab's
+    room, light and optics: :mod:`model.imaging.lab`)."""
     sim_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """External force on the simulated robot's sphere [N] (a hanging mass: (0, 0, -m g))."""
 
@@ -110,6 +113,8 @@ class Settings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a positive number, got {v!r}")
+        if self.twin_scene not in ("clean", "lab"):
+            raise ValueError(f"twin_scene: expected 'clean' or 'lab', got {self.twin_scene!r}")
         for h in self.allowed_hosts:
             if not h or any(c in h for c in "/@ ") or h.startswith("*"):
                 raise ValueError(f"allowed_hosts: {h!r} is not a host name (a name or address, no port, no wildcard)")

@@ -131,11 +131,12 @@ def _config_source(settings: Settings) -> str:
 def _simulated(settings: Settings, config: RobotConfig) -> Setup:
     from hardware import make_simulated_robot
 
-    robot = make_simulated_robot(config, twin_seed=settings.twin_seed)
+    robot = make_simulated_robot(config, twin_seed=settings.twin_seed, scene=settings.twin_scene)
     world = robot.simulator
     world.set_load(settings.sim_force)
     preview = PreviewSource(settings.twin_seed, config, lambda: (world.true_q(), np.array(world.force)),
-                            process=settings.preview_process)
+                            process=settings.preview_process,
+                            light=world.lab_light if settings.twin_scene == "lab" else None)
     calibration, source, entry = load_calibration(settings, default_cameras(), config)
     return Setup(
         config=config,
@@ -146,7 +147,8 @@ def _simulated(settings: Settings, config: RobotConfig) -> Setup:
         calibration_source=source,
         calibration_entry=entry,
         estimators_unavailable=estimators_unavailable(),
-        description=f"simulated robot and the twin's cameras (seed {settings.twin_seed})",
+        description=f"simulated robot and the twin's cameras (seed {settings.twin_seed}"
+                    + (", a lab's room and light)" if settings.twin_scene == "lab" else ")"),
         board_holder=SimulatedBoardHolder(world, seed=settings.twin_seed),
     )
 

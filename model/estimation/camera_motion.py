@@ -5,8 +5,8 @@
   joints move the robot's image consistently in every camera and leave its fixed parts where
   they are. One robust Gauss-Newton step over the joints and a rigid motion per camera, from
   the fit, separates the two; a camera whose motion is larger than :data:`MOVED_ANGLE_RAD` and
-  than its uncertainty by :data:`MOVED_SIGMAS`, and with which the model then fits
-  (:data:`MOVED_FIT_PX`), moved (the joints fitted without it would carry the knock: 0.2 deg
+  than its uncertainty by :data:`MOVED_SIGMAS` moved (an uncalibrated model's, larger than
+  :data:`UNCALIBRATED_MOVED_ANGLE_RAD` and explaining the misfit: :data:`MOVED_FIT_PX`) (the joints fitted without it would carry the knock: 0.2 deg
   of one camera put the joints 0.3 to 1.6 deg off on the lab scenes). A model too far off to
   tell (uncalibrated) gets a note instead (:func:`apparent_motion_note`).
 - :func:`image_shift`, for a tared force: between the unloaded reference's images and the
@@ -35,10 +35,10 @@ UNCALIBRATED_MOVED_ANGLE_RAD = math.radians(0.35)
 """The same threshold for a model not calibrated with its cameras: the design spread's own
 errors (joint offsets, attachments, camera poses) look like motions of 0.06 to 0.3 deg."""
 MOVED_FIT_PX = 0.45
-"""... and the model fits the images once that motion is freed (RMS below this [px]): a model
-whose own errors are larger (uncalibrated: the design spread's joint offsets, attachments and
-camera poses) shows apparent motions of 0.06 to 0.3 deg with 0.46 to 1 px left, which is
-no evidence of a knock; a knock of 0.2 deg seen by a right model leaves 0.21 to 0.31 px."""
+"""An uncalibrated model's apparent motion counts only when the model fits the images once
+it is freed (RMS below this [px]): the design spread's own errors show apparent motions of
+0.06 to 0.3 deg with 0.46 to 1 px left, no evidence of a knock. (A calibrated model's does
+not need it: a large knock leaves the one-step fit up to 1.4 px off, the joints being far.)"""
 MOVED_SHIFT_PX = 1.0
 """Between a reference and a measurement, a camera whose room moved by more than this [px]."""
 
@@ -122,8 +122,10 @@ def moved_cameras(motion: list[dict] | None, *, calibrated: bool = True) -> list
         return []
     limit = MOVED_ANGLE_RAD if calibrated else UNCALIBRATED_MOVED_ANGLE_RAD
     top = max(motion, key=lambda m: m["angle_rad"])
-    if top["angle_rad"] <= limit or top["sigmas"] <= MOVED_SIGMAS or top["rms_with_motion_px"] >= MOVED_FIT_PX:
+    if top["angle_rad"] <= limit or top["sigmas"] <= MOVED_SIGMAS:
         return []
+    if not calibrated and top["rms_with_motion_px"] >= MOVED_FIT_PX:
+        return []  # a model this far off may look moved: the motion must explain the misfit
     return [m for m in motion if m["angle_rad"] > limit and m["sigmas"] > MOVED_SIGMAS
             and m["angle_rad"] >= 0.7 * top["angle_rad"]]
 

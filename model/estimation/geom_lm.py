@@ -112,10 +112,10 @@ def _near_parts(eq: Equilibrium, cam: Camera, pixels: np.ndarray, margin: float 
     return near
 
 
-def lost_spans(ok: np.ndarray, expected: np.ndarray, *, min_fraction: float = 0.1) -> list[tuple[float, float]]:
+def lost_spans(ok: np.ndarray, expected: np.ndarray, *, min_fraction: float = 0.05) -> list[tuple[float, float]]:
     """The runs of a rod's nodes that were expected (``expected``, (M,) bool) but whose edges
     were not found (``ok``), as (start, end) fractions of the rod's length from its base;
-    runs shorter than ``min_fraction`` of the rod are left out (single nodes come and go)."""
+    runs shorter than ``min_fraction`` of the rod (9 mm) are left out (single nodes come and go)."""
     M = ok.size
     missing = expected & ~ok
     spans, k = [], 0

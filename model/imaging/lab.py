@@ -521,35 +521,47 @@ def _motion_kernel(length: float, angle: float) -> np.ndarray:
     return k / k.sum()
 
 
-def lab_images(
+def mix_lights(a: LabLight, b: LabLight, s: float) -> LabLight:
+    """The light a fraction ``s`` (0..1) of the way from ``a`` to ``b`` (a drift between frames;
+    spots are paired in order, the longer list's extra ones fade in or out)."""
+    s = float(min(max(s, 0.0), 1.0))
+    lerp = lambda x, y: (1 - s) * x + s * y  # noqa: E731
+    spots = []
+    for k in range(max(len(a.spots), len(b.spots))):
+        if k < len(a.spots) and k < len(b.spots):
+            spots.append(tuple(lerp(x, y) for x, y in zip(a.spots[k], b.spots[k])))
+        elif k < len(a.spots):
+            u, v, sg, amp = a.spots[k]
+            spots.append((u, v, sg, (1 - s) * amp))
+        else:
+            u, v, sg, amp = b.spots[k]
+            spots.append((u, v, sg, s * amp))
+    return LabLight(gain=lerp(a.gain, b.gain), gradient=(lerp(a.gradient[0], b.gradient[0]),
+                                                          lerp(a.gradient[1], b.gradient[1])),
+                    spots=tuple(spots), ambient=lerp(a.ambient, b.ambient))
+
+
+def lab_mean_images(
     twin: Twin,
     scene: LabScene,
     q,
     force=(0.0, 0.0, 0.0),
     moment=(0.0, 0.0, 0.0),
-    rng: np.random.Generator | int | None = 0,
     *,
-    light: int = 0,
     layers: Sequence[CameraLayer] | None = None,
     cameras: Sequence[Camera] | None = None,
     equilibrium=None,
     occluders: bool = True,
 ) -> list[np.ndarray]:
-    """The cameras' 8-bit images of the twin's true robot at ``q`` [rad] under ``force`` [N]
-    in the lab ``scene``, under its ``light``-th illumination.
-
-    ``layers``: :func:`lab_layers` of these cameras (made when not given: about 0.5 s per
-    camera at 2560 x 1920; keep them for a scene's frames). ``cameras``: the cameras that
-    form the images (default the twin's true ones; e.g. a :func:`bumped_camera`).
-    ``occluders``: draw the scene's occluders. ``rng``: the sensor noise (None: noiseless)."""
-    if not 0 <= int(light) < len(scene.lights):
-        raise InvalidRequest(f"light: expected 0..{len(scene.lights) - 1}, got {light!r}")
+    """Per camera, the lab scene's image before its light, noise and compression: the
+    composited radiance (robot, room, occluders), vignetted and blurred (float32). The light
+    field is smooth, so it is applied after the blur (:func:`expose_lab`): a scene that stands
+    still is composited once and exposed under a drifting light frame by frame."""
     cams = list(twin.cameras) if cameras is None else list(cameras)
     if len(cams) != len(twin.cameras):
         raise InvalidRequest(f"cameras: expected {len(twin.cameras)}, got {len(cams)}")
     eq = equilibrium if equilibrium is not None else twin_equilibrium(twin, q, force, moment)
     layers = lab_layers(twin, scene, cams) if layers is None else layers
-    rng = _generator(rng)
     scene_r = scene_from_equilibrium(eq)
     materials = {**dict(twin.materials), "rod": scene.rod_material}
     out = []
@@ -567,19 +579,66 @@ def lab_images(
         L = np.where(front, ahead, behind).astype(np.float32)
         if occluders and scene.occluders:
             _draw_occluders(cam, scene, opt.light_dir, L, np.minimum(robot_depth, layer.depth))
-        lit = scene.lights[int(light)]
-        L *= _light_field(cam, lit)
-        L += np.float32(lit.ambient)
         L *= twin.vignettes[i]  # the lens's fall-off: a bumped camera keeps its lens
         L = cv2.GaussianBlur(L, (0, 0), opt.blur_sigma, borderType=cv2.BORDER_REFLECT)
         if scene.motion_blur_px > 0:
             L = cv2.filter2D(L, -1, _motion_kernel(scene.motion_blur_px, scene.motion_blur_angle),
                              borderType=cv2.BORDER_REFLECT)
+        L.flags.writeable = False
+        out.append(L)
+    return out
+
+
+def expose_lab(twin: Twin, scene: LabScene, means: Sequence[np.ndarray], light: int | LabLight = 0,
+               rng: np.random.Generator | int | None = 0) -> list[np.ndarray]:
+    """8-bit images from :func:`lab_mean_images`: under ``light`` (an index into the scene's
+    lights, or a :class:`LabLight`), the twin's Poisson-Gaussian noise and quantisation (its
+    exposure kernel), then the scene's JPEG compression."""
+    if isinstance(light, LabLight):
+        lit = light
+    else:
+        if not 0 <= int(light) < len(scene.lights):
+            raise InvalidRequest(f"light: expected 0..{len(scene.lights) - 1}, got {light!r}")
+        lit = scene.lights[int(light)]
+    rng = _generator(rng)
+    out = []
+    for i, (mean, cam, opt) in enumerate(zip(means, twin.cameras, twin.optics)):
+        L = mean * _light_field(cam, lit) + np.float32(lit.ambient) * twin.vignettes[i]
         image = np.empty((cam.height, cam.width), np.uint8)
         fast.expose_mean(np.ascontiguousarray(L, np.float32), float(opt.full_well), float(opt.read_noise),
                          float(opt.black_level), rng is not None, _noise_key(rng), fast.NORMAL_TABLE, image)
         if scene.jpeg_quality is not None:
-            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(scene.jpeg_quality)])
+            _, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(scene.jpeg_quality)])
             image = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
         out.append(image)
     return out
+
+
+def lab_images(
+    twin: Twin,
+    scene: LabScene,
+    q,
+    force=(0.0, 0.0, 0.0),
+    moment=(0.0, 0.0, 0.0),
+    rng: np.random.Generator | int | None = 0,
+    *,
+    light: int | LabLight = 0,
+    layers: Sequence[CameraLayer] | None = None,
+    cameras: Sequence[Camera] | None = None,
+    equilibrium=None,
+    occluders: bool = True,
+) -> list[np.ndarray]:
+    """The cameras' 8-bit images of the twin's true robot at ``q`` [rad] under ``force`` [N]
+    in the lab ``scene``, under its ``light``-th illumination (or a :class:`LabLight`).
+
+    ``layers``: :func:`lab_layers` of these cameras (made when not given: about 0.5 s per
+    camera at 2560 x 1920; keep them for a scene's frames). ``cameras``: the cameras that
+    form the images (default the twin's true ones; e.g. a :func:`bumped_camera`).
+    ``occluders``: draw the scene's occluders. ``rng``: the sensor noise (None: noiseless).
+    :func:`lab_mean_images` then :func:`expose_lab`."""
+    if not isinstance(light, LabLight) and not 0 <= int(light) < len(scene.lights):
+        raise InvalidRequest(f"light: expected 0..{len(scene.lights) - 1}, got {light!r}")
+    cams = list(twin.cameras) if cameras is None else list(cameras)
+    means = lab_mean_images(twin, scene, q, force, moment, layers=layers, cameras=cams, equilibrium=equilibrium,
+                            occluders=occluders)
+    return expose_lab(twin, scene, means, light, rng)
