@@ -26,11 +26,12 @@ from ..mechanics.config import RobotConfig
 from . import geometric as geo
 from .observe import Observation, View
 
-MOVED_ANGLE_RAD = math.radians(0.07)
+MOVED_ANGLE_RAD = math.radians(0.1)
 """A camera whose image moved by more than this (shift over focal length, or roll) moved ..."""
 MOVED_SIGMAS = 15.0
 """... by more than this many of its standard deviations (the model's own misfit moves the
-estimate of a still camera by 0.004 to 0.055 deg at 5 to 14 sigmas on the lab scenes) ..."""
+estimate of a still camera by 0.004 to 0.08 deg at 5 to 14 sigmas on the lab scenes and the
+clean twin; a knock of 0.2 deg is measured as 0.14 to 0.19 deg, at 40 to 130 sigmas) ..."""
 UNCALIBRATED_MOVED_ANGLE_RAD = math.radians(0.35)
 """The same threshold for a model not calibrated with its cameras: the design spread's own
 errors (joint offsets, attachments, camera poses) look like motions of 0.06 to 0.3 deg."""
@@ -143,18 +144,23 @@ def apparent_motion_note(motion: list[dict] | None, *, calibrated: bool = True) 
             "are not calibrated together (trirod calibrate model)")
 
 
-SHIFT_SCALE = 4
-"""Resolution of the phase correlation (1/4: a knock of 0.1 deg is still 1.5 px there)."""
+SHIFT_MIN_WIDTH = 640
+"""The phase correlation works on the image reduced to about this width (1/4 of the paper's
+cameras: a knock of 0.1 deg is still 1.5 px there)."""
+SHIFT_MIN_ECC = 0.6
+"""The ECC alignment's correlation below which the room has too little texture to tell a
+shift (the clean twin's black velvet): no verdict."""
 
 
-def image_shift(reference: View, view: View, rods_px: np.ndarray, reach_px: float) -> tuple[float, float, float]:
+def image_shift(reference: View, view: View, rods_px: np.ndarray, reach_px: float) -> tuple[float, float, float] | None:
     """How far ``view``'s room moved against ``reference``'s: (du, dv) [px] and the roll [rad]
-    about the image centre. At 1/:data:`SHIFT_SCALE` resolution, each image high-passed (the
-    light's slow changes out), the rods' band (``rods_px`` (R, M, 2) their centrelines in the
-    reference, and ``reach_px`` around them, where a load moves them) left out: the phase
-    correlation for the shift, then OpenCV's ECC alignment (a Euclidean motion) from it for
-    the roll (a knock turns a camera about any axis)."""
-    s = SHIFT_SCALE
+    about the image centre; None when the room has too little texture to tell
+    (:data:`SHIFT_MIN_ECC`). At about :data:`SHIFT_MIN_WIDTH` pixels across, each image
+    high-passed (the light's slow changes out), the rods' band (``rods_px`` (R, M, 2) their
+    centrelines in the reference, and ``reach_px`` around them, where a load moves them) left
+    out: the phase correlation for the shift, then OpenCV's ECC alignment (a Euclidean
+    motion) from it for the roll (a knock turns a camera about any axis)."""
+    s = max(1, reference.grey.shape[1] // SHIFT_MIN_WIDTH)
     h, w = reference.grey.shape[0] // s, reference.grey.shape[1] // s
     band = np.zeros((h, w), np.uint8)
     pts = [np.round((np.asarray(r) + 0.5) / s - 0.5).astype(np.int32) for r in rods_px]
@@ -173,11 +179,12 @@ def image_shift(reference: View, view: View, rods_px: np.ndarray, reach_px: floa
     roll = 0.0
     try:
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-5)
-        _, warp = cv2.findTransformECC(out[0], out[1], warp, cv2.MOTION_EUCLIDEAN, crit, (1 - band).astype(np.uint8), 3)
-        roll = float(math.atan2(warp[1, 0], warp[0, 0]))
-        # the translation about the centre rather than the origin
-        t = warp[:, 2] - (c - warp[:, :2] @ c)
-        du, dv = float(t[0]), float(t[1])
+        cc, warp = cv2.findTransformECC(out[0], out[1], warp, cv2.MOTION_EUCLIDEAN, crit, (1 - band).astype(np.uint8), 3)
     except cv2.error:
-        pass  # no texture to align on: the phase correlation's shift alone
-    return s * du, s * dv, roll
+        return None  # no texture to align on
+    if not cc > SHIFT_MIN_ECC:
+        return None
+    roll = float(math.atan2(warp[1, 0], warp[0, 0]))
+    # the translation about the centre rather than the origin
+    t = warp[:, 2] - (c - warp[:, :2] @ c)
+    return s * float(t[0]), s * float(t[1]), roll

@@ -419,6 +419,8 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
         shifts_px = _moved_since_reference(reference, obs, config)
         details["camera_shift_px"] = shifts_px
         for view in obs.views:
+            if shifts_px[view.camera.name] is None:
+                continue  # too little texture in the room to tell
             du, dv, roll = shifts_px[view.camera.name]
             # the roll's largest displacement: at the image's corner
             moved = max(math.hypot(du, dv), abs(roll) * 0.5 * math.hypot(view.camera.width, view.camera.height))

@@ -68,6 +68,10 @@ def _residuals(xy, seg, t, M, D, dD, ref, gx, gy, origin, observed, e, J):  # pr
             J[k, j] = gxv * dux + gyv * duy
 
 
+SETTLED_N = 2e-4
+"""A step of the force below this [N] counts as settled whatever the estimate's sd."""
+
+
 @dataclass(frozen=True, eq=False)
 class PhotometricResult:
     x: np.ndarray  # the free parameters
@@ -160,7 +164,7 @@ def refine_force(
     *,
     sampling: geo.Sampling,
     extra_px: float = 3.0,
-    iterations: int = 5,
+    iterations: int = 8,
     huber_sigmas: float = 3.0,
     cache: dict | None = None,
     shifts: list[np.ndarray] | None = None,
@@ -266,12 +270,15 @@ def refine_force(
         Hinv = Hinv_all[:nf, :nf]  # the force's marginal (the light map profiled out)
         cov = s2 * Hinv
         if it == iterations:
-            converged = bool(np.all(np.abs(step[:nf]) < 0.3 * np.sqrt(np.diag(cov)))) if it > 0 else False
+            # settled: the last step small against the estimate's sd, or below 0.2 mN (a lab's
+            # light map and textured band slow the chord iteration; tenths of a mN are noise)
+            converged = bool(np.all(np.abs(step[:nf]) < np.maximum(0.3 * np.sqrt(np.diag(cov)), SETTLED_N))) \
+                if it > 0 else False
             break
         step = -Hinv_all @ g_
         x = x + step[:nf]
         nuis = nuis + step[nf:]
-        if np.all(np.abs(step[:nf]) < 0.05 * np.sqrt(np.diag(cov))):
+        if np.all(np.abs(step[:nf]) < np.maximum(0.05 * np.sqrt(np.diag(cov)), 0.25 * SETTLED_N)):
             converged = True
             break
     gain = None
