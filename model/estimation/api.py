@@ -24,7 +24,7 @@ from ..imaging.camera import Camera
 from ..mechanics.config import RobotConfig
 from ..errors import InvalidRequest
 from ..mechanics.solver import Equilibrium, validate_joints
-from .geom_lm import estimate_force_geom, estimate_joints_geom, track_tared_force
+from .geom_lm import GeomOptions, estimate_force_geom, estimate_joints_geom, track_tared_force
 from .mi import estimate_force_mi, estimate_joints_mi
 from .observe import Observation, prepare
 from .results import Cancelled, ForceEstimate, JointEstimate
@@ -261,7 +261,13 @@ class JointTracker:
         local = replace(self.search, fallback=False)
         initial = self.last.equilibrium if self.last is not None else None
         tol = self.last.details.get("tolerance") if (self.last is not None and self.method == "geom-lm") else None
-        kw = dict(method=self.method, options=self.options, progress=progress, should_stop=should_stop,
+        options = self.options
+        if self.method == "geom-lm" and self.last is not None and self.lost == 0:
+            # a tracked frame starts within a few tenths of a pixel: measured precisely at once,
+            # with the cameras' blur of the last frame (they do not change between frames)
+            base = options if options is not None else GeomOptions()
+            options = replace(base, precise_first=True, blur_sigmas=self.last.details.get("blur_sigmas"))
+        kw = dict(method=self.method, options=options, progress=progress, should_stop=should_stop,
                   tolerance=tol, search=local)
         starts = []
         if self.q is not None and (self.lost == 0 or not self.recover):

@@ -144,9 +144,9 @@ def apparent_motion_note(motion: list[dict] | None, *, calibrated: bool = True) 
             "are not calibrated together (trirod calibrate model)")
 
 
-SHIFT_MIN_WIDTH = 640
-"""The phase correlation works on the image reduced to about this width (1/4 of the paper's
-cameras: a knock of 0.1 deg is still 1.5 px there)."""
+SHIFT_MIN_WIDTH = 400
+"""The phase correlation works on the image reduced to about this width (1/6 of the paper's
+cameras: a knock of 0.1 deg is 1 px there, ECC aligns to a few hundredths)."""
 SHIFT_MIN_ECC = 0.6
 """The ECC alignment's correlation below which the room has too little texture to tell a
 shift (the clean twin's black velvet): no verdict."""
@@ -167,7 +167,7 @@ def image_shift(reference: View, view: View, rods_px: np.ndarray, reach_px: floa
     cv2.polylines(band, pts, False, 1, max(1, int(round(2 * reach_px / s))))
     out = []
     for v in (reference, view):
-        g = cv2.resize(np.asarray(v.grey[: h * s, : w * s], np.float32), (w, h), interpolation=cv2.INTER_AREA)
+        g = cv2.resize(v.grey[: h * s, : w * s], (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
         g = g - cv2.GaussianBlur(g, (0, 0), 6.0)
         g[band > 0] = 0.0
         out.append(g)
@@ -178,7 +178,7 @@ def image_shift(reference: View, view: View, rods_px: np.ndarray, reach_px: floa
     warp = np.array([[1.0, 0.0, du], [0.0, 1.0, dv]], np.float32)
     roll = 0.0
     try:
-        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-5)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 1e-4)
         cc, warp = cv2.findTransformECC(out[0], out[1], warp, cv2.MOTION_EUCLIDEAN, crit, (1 - band).astype(np.uint8), 3)
     except cv2.error:
         return None  # no texture to align on

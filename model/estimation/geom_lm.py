@@ -89,6 +89,12 @@ class GeomOptions:
     """Margin around the model's parts for the foreign-object test [m at the robot]."""
     foreign_band_m: float = 0.015
     """The foreign-object test looks within this distance of the model's rods [m]."""
+    blur_sigmas: tuple | None = None
+    """Per camera, the optics' blur sigma [px] the precise measurement holds (None: measured in
+    each fit, :func:`.geometric.blur_sigmas`); a tracker passes the last frame's."""
+    precise_first: bool = False
+    """Measure with the rods' profiles from the first anchor (a start within a few tenths of
+    a pixel, as a tracked frame's), not only once the cheap edges have converged."""
     calibrated: bool | None = None
     """Whether the model and the cameras were calibrated together (its errors then small):
     a camera's motion of 0.07 deg is a knock; uncalibrated, only beyond 0.35 deg (the design
@@ -287,7 +293,8 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
     params = geo.Parameters((0, 1, 2), np.concatenate([q0, np.zeros(3)]))
     try:
         fit = geo.fit(config, obs, params, initial=initial, huber_px=opts.huber_px, max_nfev=opts.max_nfev,
-                      should_stop=should_stop, progress=progress)
+                      should_stop=should_stop, progress=progress, blur=opts.blur_sigmas,
+                      precise_first=opts.precise_first)
     except geo.Stopped:
         raise Cancelled("joint estimation stopped on request") from None
     reasons, notes = _reliability(fit, obs, opts, absolute=True)
@@ -338,6 +345,7 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
                  "inflation": fit.inflation, "coverage": fit.coverage,
                  "tolerance": None if tol is None else (q, tol, gain), "load_test": load,
                  "camera_motion": motion,
+                 "blur_sigmas": fit.residuals.sigmas if fit.residuals is not None else None,
                  "covariance_noise": cov_noise, "covariance_model": tol, "model_gain": gain},
     )
 
@@ -687,6 +695,6 @@ def _tare(reference: JointEstimate, config: RobotConfig, sampling, window: float
         if mv is None:
             raise InvalidRequest("reference: the model has no equilibrium at the reference joints")
         sel = geo.select_nodes(mv, obs, window=window)
-        sigmas = geo.blur_sigmas(mv, obs, sel, window=window)  # held by the measurements tared on it
-        tare["cache"][key] = (sel, geo.fine_residuals(mv, obs, sel, window=window, sigmas=sigmas))
+        # the cheap edges, as the tared measurement's: their shading bias is the same in both
+        tare["cache"][key] = (sel, geo.fine_residuals(mv, obs, sel, window=window, precise=False))
     return tare["cache"][key]

@@ -650,11 +650,15 @@ def fit(
     reanchor_px: float = 0.3,
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[str, float], None] | None = None,
+    blur: tuple | None = None,
+    precise_first: bool = False,
 ) -> FitResult:
     """Robust least squares of the geometric residuals over the free parameters.
 
     ``coarse`` None: run the coarse stage when the start is more than ~6 px off.
     ``reference``: tare residuals to subtract node by node (same layout; force estimation).
+    ``blur``: per camera, the blur the precise measurement holds (None: :func:`blur_sigmas`);
+    ``precise_first``: measure precisely from the first anchor (a start already close).
     """
     ev = _Evaluator(config, params, obs, initial, should_stop, sampling)
     lo, hi = params.bounds(config)
@@ -710,15 +714,17 @@ def fit(
     total_nfev = 0
     converged = False
     # converge on the cheap edges (their shading bias is a tenth of a pixel), then measure once
-    # more with the rod's profile fitted (:func:`edge_offsets`) and solve from there; a tared
-    # fit measures once, precisely, as its reference was measured
-    precise = reference is not None
-    sigmas = None
+    # more with the rod's profile fitted (:func:`edge_offsets`) and solve from there. A tared
+    # fit measures once with the cheap edges, as its reference was measured: the edges' bias
+    # is the shading's, the same in both images, and cancels in the tare
+    absolute = reference is None
+    precise = absolute and precise_first
+    sigmas = blur if blur is not None and all(b is not None for b in blur) else None
     n_outer = 1 if reference is not None else max_outer + 1
     for outer in range(n_outer):
-        precise = precise or outer == n_outer - 1
+        precise = absolute and (precise or outer == n_outer - 1)
         if precise and sigmas is None:
-            sigmas = reference.sigmas if reference is not None else blur_sigmas(anchor, obs, sel, window=win)
+            sigmas = blur_sigmas(anchor, obs, sel, window=win)
         meas = fine_residuals(anchor, obs, sel, window=win, precise=precise, sigmas=sigmas)
         ok = meas.ok.copy()
         off = -meas.r  # observed centre offset along the anchor normal [px]
@@ -758,7 +764,7 @@ def fit(
         converged = res.status > 0
         anchor = new
         if moved < reanchor_px:
-            if precise:
+            if precise or not absolute:
                 break
             precise = True
     stages.append({"stage": "fine", "nfev": total_nfev, "anchors": outer + 1, "time_s": time.perf_counter() - t0})

@@ -14,9 +14,12 @@ is already nearly right, so two or three iterations suffice.
 The light changes between the reference and the measurement in a lab (daylight, auto
 exposure, a lamp moved): the reference is compared through an affine intensity map per
 camera whose gain and offset vary linearly across the image, ``I(x) = (1 + a(x)) I_ref(x - u)
-+ b(x)``, six nuisance parameters per camera fitted with the force (their columns are the
-reference's values and ones, times 1, x, y). Without it a 20 % change of exposure moved a
-tared fz by 8 to 14 mN on the lab scenes; the map costs nothing measurable.
++ b(x)`` (six numbers a camera: the reference's values and ones, times 1, x, y), fitted by
+robust least squares on the band at the start and again after the first step, and the
+observed intensities mapped back through it; the force's iterations then run as under one
+light (the map changes intensities, the force positions: the two hardly mix, and fitted
+jointly the nine-column products cost 4 times the refinement). Without it a 20 % change of
+exposure moved a tared fz by 8 to 14 mN on the lab scenes.
 """
 
 from __future__ import annotations
@@ -86,6 +89,8 @@ class PhotometricResult:
     model_gain: np.ndarray | None = None
     """(n_free, P): how the estimate moves per unit error of the model's parameters (truth
     minus model), from the ``shifts`` given (:func:`model.estimation.uncertainty.model_gain`)."""
+    light_map: dict | None = None
+    """Per camera index, the light map's six numbers (gain on 1, x, y; offset on 1, x, y)."""
 
 
 @dataclass(eq=False)
@@ -176,8 +181,8 @@ def refine_force(
     (loaded minus unloaded, [px]) with respect to P model parameters; the result's
     ``model_gain`` then says how the estimate follows an error of those parameters: the
     intensity residuals move by ``grad I_ref . du`` (the same warp Jacobian as the force's).
-    ``light``: fit the affine intensity map between the reference and these images (module
-    docstring); False: the same light is assumed.
+    ``light``: map the observed intensities through the light map between the reference and
+    these images (module docstring); False: the same light is assumed.
     """
     q = np.asarray(ref_eq.q, float)
     key = ("photometric", sampling, config, round(extra_px, 6))
@@ -196,18 +201,12 @@ def refine_force(
             cache[key] = (mv_ref, bands)
     if all(b is None for b in bands):
         return None
-    observed = [None if b is None else v.grey[b.yx].astype(np.float64) for v, b in zip(obs.views, bands)]
-    # the light map's basis per band pixel: 1, x, y (image coordinates over the image's size)
-    lbasis = []
-    for v, b in zip(obs.views, bands):
-        if b is None or not light:
-            lbasis.append(None)
-            continue
-        cam = v.camera
-        lbasis.append(np.column_stack([np.ones(b.t.size), (b.xy[:, 0] - 0.5 * cam.width) / cam.width,
-                                       (b.xy[:, 1] - 0.5 * cam.height) / cam.height]))
-    n_light = sum(6 for lb in lbasis if lb is not None)
-    nuis = np.zeros(n_light)
+    raw = [None if b is None else v.grey[b.yx].astype(np.float64) for v, b in zip(obs.views, bands)]
+    observed = list(raw)
+    lbasis = [None if b is None else np.column_stack([np.ones(b.t.size), (b.xy[:, 0] - 0.5 * v.camera.width) / v.camera.width,
+                                                      (b.xy[:, 1] - 0.5 * v.camera.height) / v.camera.height])
+              for v, b in zip(obs.views, bands)]
+    light_maps: dict[int, np.ndarray] = {}
     x = np.array(x0, float)
     n_solves = 0
     last = ref_eq
@@ -216,7 +215,6 @@ def refine_force(
     converged = False
     dD_fixed = None
     dus: dict[int, np.ndarray] = {}
-    nf = x.size
     for it in range(iterations + 1):
         # chord Gauss-Newton: the displacement field's Jacobian of the first iterate is kept
         mv = geo.evaluate(config, params, x, obs, initial=last, jacobian=dD_fixed is None, sampling=sampling)
@@ -225,8 +223,6 @@ def refine_force(
             return None
         last = mv.eq
         es, Js = [], []
-        light_gain = {}  # per camera: 1 + a(x) at the band's pixels (the warp's derivatives scale by it)
-        k_light = 0
         for ci, band in enumerate(bands):
             if band is None:
                 continue
@@ -236,23 +232,14 @@ def refine_force(
                 dus[ci] = np.ascontiguousarray(mv.dpix[ci].reshape(-1, 2, x.size))
             e = np.empty(band.t.size)
             Jc = np.empty((band.t.size, x.size))
+            if light and it < 2:  # the light map, at the start and after the first step
+                _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
+                           band.origin, raw[ci], e, Jc)
+                observed[ci] = _map_light(raw[ci], raw[ci] - e, lbasis[ci], huber_sigmas, light_maps, ci)
             _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
                        band.origin, observed[ci], e, Jc)
-            Jfull = np.zeros((band.t.size, nf + n_light))
-            if lbasis[ci] is not None:
-                val = observed[ci] - e  # the warped reference
-                lb = lbasis[ci]
-                a = lb @ nuis[k_light:k_light + 3]
-                b_ = lb @ nuis[k_light + 3:k_light + 6]
-                e = e - a * val - b_
-                Jc = Jc * (1.0 + a)[:, None]
-                light_gain[ci] = 1.0 + a
-                Jfull[:, nf + k_light:nf + k_light + 3] = -val[:, None] * lb
-                Jfull[:, nf + k_light + 3:nf + k_light + 6] = -lb
-                k_light += 6
-            Jfull[:, :nf] = Jc
             es.append(e)
-            Js.append(Jfull)
+            Js.append(Jc)
         dD_fixed = True
         e = np.concatenate(es)
         J = np.concatenate(Js)
@@ -262,23 +249,21 @@ def refine_force(
         H = (J * w[:, None]).T @ J
         g_ = (J * w[:, None]).T @ e
         rms = float(np.sqrt(np.mean(e**2)))
-        s2 = float(np.sum(w * e**2) / max(e.size - J.shape[1], 1))
+        s2 = float(np.sum(w * e**2) / max(e.size - x.size, 1))
         try:
-            Hinv_all = np.linalg.inv(H)
+            Hinv = np.linalg.inv(H)
         except np.linalg.LinAlgError:
             return None
-        Hinv = Hinv_all[:nf, :nf]  # the force's marginal (the light map profiled out)
         cov = s2 * Hinv
         if it == iterations:
-            # settled: the last step small against the estimate's sd, or below 0.2 mN (a lab's
-            # light map and textured band slow the chord iteration; tenths of a mN are noise)
-            converged = bool(np.all(np.abs(step[:nf]) < np.maximum(0.3 * np.sqrt(np.diag(cov)), SETTLED_N))) \
+            # settled: the last step small against the estimate's sd, or below 0.2 mN (tenths of
+            # a mN are noise)
+            converged = bool(np.all(np.abs(step) < np.maximum(0.3 * np.sqrt(np.diag(cov)), SETTLED_N))) \
                 if it > 0 else False
             break
-        step = -Hinv_all @ g_
-        x = x + step[:nf]
-        nuis = nuis + step[nf:]
-        if np.all(np.abs(step[:nf]) < np.maximum(0.05 * np.sqrt(np.diag(cov)), 0.25 * SETTLED_N)):
+        step = -Hinv @ g_
+        x = x + step
+        if it >= 1 and np.all(np.abs(step) < np.maximum(0.05 * np.sqrt(np.diag(cov)), 0.25 * SETTLED_N)):
             converged = True
             break
     gain = None
@@ -287,7 +272,6 @@ def refine_force(
         # segment from the nodes' derivatives: J^T W S is summed per node first (bincount),
         # never forming the (pixels x parameters) matrix (a skinny product that OpenBLAS's
         # threads made take up to 1.5 s on the shared machine).
-        # (with the light map, every column: the force's part of H^-1 J^T W S holds its cross terms)
         Jw = J * w[:, None]  # the last iterate's Jacobian and weights
         B = 0.0
         start = 0
@@ -308,11 +292,38 @@ def refine_force(
             i0 = (band.seg // (M - 1)) * M + band.seg % (M - 1)
             dD = shifts[ci]  # (nodes, 2, P)
             for axis in (0, 1):
-                wa = Jc * (grad[:, axis] * light_gain.get(ci, 1.0))[:, None]  # (K, n)
+                wa = Jc * grad[:, axis:axis + 1]  # (K, n)
                 A = np.stack([np.bincount(i0, wa[:, j] * (1.0 - band.t), minlength=n_nodes)
                               + np.bincount(i0 + 1, wa[:, j] * band.t, minlength=n_nodes)
                               for j in range(wa.shape[1])], axis=1)  # (nodes, n)
                 B = B + A.T @ dD[:, axis, :]
-        gain = (Hinv_all @ B)[:nf]
+        gain = Hinv @ B
     return PhotometricResult(x=x, force=params.full(x)[3:], covariance=cov, n_pixels=int(e.size), rms_dn=rms,
-                             iterations=it, converged=converged, n_solves=n_solves, eq=last, model_gain=gain)
+                             iterations=it, converged=converged, n_solves=n_solves, eq=last, model_gain=gain,
+                             light_map={ci: m.tolist() for ci, m in light_maps.items()})
+
+
+def _map_light(observed: np.ndarray, warped_ref: np.ndarray, basis: np.ndarray, huber_sigmas: float,
+               maps: dict, ci: int) -> np.ndarray:
+    """The observed intensities mapped back to the reference's light: the robust (Huber, two
+    passes) least-squares ``observed ~ (1 + a(x)) warped_ref + b(x)``, a and b linear in the
+    ``basis`` (1, x, y); ``maps[ci]`` keeps the six numbers. A map that would take a gain
+    below 0.2 is not used (no light makes the images that dark)."""
+    A = np.concatenate([warped_ref[:, None] * basis, basis], axis=1)
+    r0 = observed - warped_ref
+    w = np.ones_like(r0)
+    coef = np.zeros(6)
+    for _ in range(2):
+        Aw = A * w[:, None]
+        try:
+            coef = np.linalg.solve(np.einsum("ki,kj->ij", Aw, A), np.einsum("ki,k->i", Aw, r0))
+        except np.linalg.LinAlgError:
+            return observed
+        res = r0 - A @ coef
+        s = 1.4826 * float(np.median(np.abs(res - np.median(res)))) + 1e-9
+        w = np.minimum(1.0, huber_sigmas * s / np.maximum(np.abs(res), 1e-12))
+    gain = 1.0 + basis @ coef[:3]
+    if np.min(gain) < 0.2:
+        return observed
+    maps[ci] = coef
+    return (observed - basis @ coef[3:]) / gain
