@@ -108,6 +108,7 @@ def run_lab(lab: int, *, seed0: int, scenes: int, log) -> list[dict[str, Any]]:
                 "joints_error_deg": np.abs(np.degrees(j.q - q)).tolist(), "joints_reliable": bool(j.reliable),
                 "joints_time_s": tj, "joints_reasons": list(j.reasons), "joints_notes": list(j.notes),
                 "force_error_n": (fe.force - f).tolist(), "force_reliable": bool(fe.reliable), "force_time_s": tf,
+                "force_sd_n": None if fe.std is None else np.asarray(fe.std).tolist(),
                 "force_reasons": list(fe.reasons),
             }
             if cond == "lab":
