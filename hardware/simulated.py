@@ -47,6 +47,12 @@ class SimulatedWorld:
             simulator.joint_angles if simulator is not None else (lambda: np.zeros(3)))
         self._board: tuple[Any, np.ndarray, np.ndarray] | None = None
         self._still = _StillScene()
+        self._exposed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def last_exposure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(true joints [rad], force [N], moment [N m]) of the latest render: what the last
+        frames show (a recording keeps it as the truth of a capture); None before any."""
+        return self._exposed
 
     def set_load(self, force: Sequence[float] = (0.0, 0.0, 0.0), moment: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         """Change the external load on the simulated platform."""
@@ -77,6 +83,7 @@ class SimulatedWorld:
             force, moment = self.force.copy(), self.moment.copy()
             board = self._board
         q = np.clip(self.true_q(), self.twin.config.joint_min, self.twin.config.joint_max)
+        self._exposed = (q, force, moment)
         if board is not None:
             return self._render_with_board(q, force, moment, *board)
         state = (q.tobytes(), force.tobytes(), moment.tobytes())

@@ -57,6 +57,12 @@ class Hub:
         self._camera_count = int(camera_count)
         self._cameras_unavailable = cameras_unavailable
         self._closed = False
+        self._listeners: list = []
+
+    def subscribe(self, listener) -> None:
+        """Call ``listener(part)`` with every part published from now on, in the publishing
+        thread, after the swap (a recorder: it must be quick and must not raise)."""
+        self._listeners = [*self._listeners, listener]
 
     # ---------------------------------------------------------------- writers
     def publish(self, part: SetupPart | MotionPart | FramesPart | RunsPart | FusionPart) -> None:
@@ -67,6 +73,8 @@ class Hub:
             self._seq += 1
             self._snapshot = None
             self._cond.notify_all()
+        for listener in self._listeners:
+            listener(part)
 
     def set_cameras_unavailable(self, reason: str | None) -> None:
         with self._cond:

@@ -80,6 +80,9 @@ class Capture:
     """Unix time of the exposure [s]."""
     monotonic: float
     """``time.monotonic()`` of the exposure [s]."""
+    q_measured: np.ndarray | None = None
+    """The joints the servos read during the exposure (the mean of the readings before and
+    after it) [rad]: a tracked frame's fit starts there."""
 
 
 @runtime_checkable

@@ -30,7 +30,7 @@ from app.version import package_version
 from . import viser_proxy
 from .access import SAFE_METHODS, AccessGuard, AccessRule
 from .api.routes import calibration, cameras, estimations, force, health, joints, platform, simulation, state, stop
-from .api.routes import camera_calibration, model_calibration
+from .api.routes import camera_calibration, model_calibration, recordings
 from .calibration import CalibrationService
 from .calibration_sessions import CalibrationSessions
 from .force import ForceStream
@@ -40,6 +40,7 @@ from .limits import BodyLimit
 from .motion import MotionService
 from .parts import SetupPart
 from .previews import PreviewService
+from .recorder import RecorderService
 from .runs import RunService
 from .settings import Settings
 from .setup import Setup, build_setup
@@ -89,6 +90,8 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         runs = RunService(hub, store, previews, motion=motion, force=force_stream,
                           estimators_unavailable=built.estimators_unavailable)
         hub.publish(runs.initial_part())
+        recorder = RecorderService(hub, settings.recordings_dir, motion=motion, previews=previews, force=force_stream,
+                                   truth=built.truth, live=_live_sink(settings), replay=built.replay is not None)
         for service in (motion, previews, runs):
             service.start()
         app.state.settings = settings
@@ -98,6 +101,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         app.state.previews = previews
         app.state.runs = runs
         app.state.force = force_stream
+        app.state.recorder = recorder
         app.state.calibration = CalibrationService(hub, previews, settings.saved_calibration_path,
                                                    settings.saved_uncertainty_path)
         app.state.calibration_sessions = CalibrationSessions.build(
@@ -122,6 +126,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             if server is not None:
                 await asyncio.to_thread(server.stop)
             await proxy.aclose()  # type: ignore[attr-defined]
+            await asyncio.to_thread(recorder.close)  # the file in progress is finished
             await asyncio.to_thread(app.state.calibration_sessions.close)
             await asyncio.to_thread(runs.close)
             await asyncio.to_thread(previews.close)
@@ -156,7 +161,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     _install_error_handlers(app)
     for module in (health, state, joints, platform, estimations, cameras, calibration, stop, simulation, force):
         app.include_router(module.router)
-    for module in (camera_calibration, model_calibration):
+    for module in (camera_calibration, model_calibration, recordings):
         app.include_router(module.router)
     app.include_router(proxy)
 
@@ -259,6 +264,15 @@ def _servo_calibration(settings: Settings):
     from model.servo.calibration import load_servo_calibration
 
     return None if settings.servo_calibration_file is None else load_servo_calibration(settings.servo_calibration_file)
+
+
+def _live_sink(settings: Settings):
+    """Foxglove's live WebSocket on loopback (``--foxglove-port``), else None."""
+    if settings.foxglove_port is None:
+        return None
+    from app.recording.live import FoxgloveLive
+
+    return FoxgloveLive(settings.foxglove_port)
 
 
 def _start_scene(settings: Settings, hub: Hub):

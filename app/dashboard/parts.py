@@ -145,6 +145,10 @@ class Reference:
     """The estimator's own joints estimate (images included) the tare needs."""
     setup_version: int = 0
     """The calibration (:class:`SetupPart` version) it was estimated with: a new one makes it stale."""
+    capture: Any = field(default=None, repr=False)
+    """Its frames (:class:`~app.dashboard.interfaces.Capture`): a recording keeps them, so that
+    tared forces can be estimated again offline."""
+    method: str = ""
 
 
 @dataclass(frozen=True, eq=False)

@@ -56,6 +56,9 @@ class PreviewService:
         self._key: tuple | None = None
         self._offered: tuple[Capture, np.ndarray] | None = None
         self._capture_lock = threading.Lock()
+        self.on_capture: list = []
+        """Callables ``f(capture)`` run in the capturing thread after every full-resolution
+        capture (a recorder); they must be quick and must not raise."""
 
     @property
     def count(self) -> int:
@@ -91,17 +94,25 @@ class PreviewService:
 
     # ------------------------------------------------------------------ for the runs service
     def capture(self) -> Capture:
-        """Full-resolution frames of every camera, taken now (blocks for the exposure)."""
+        """Full-resolution frames of every camera, taken now (blocks for the exposure), with
+        the joints the servos read meanwhile."""
         if self.source is None:
             raise RuntimeError(self.unavailable or "no cameras")
         with self._capture_lock:
+            q_before = np.array(self.hub.motion.q_present)
             t_mono, t_unix = time.monotonic(), time.time()
             images = []
             for img in self.source.grab():
                 a = np.asarray(img)
                 a.flags.writeable = False
                 images.append(a)
-        return Capture(tuple(images), t_unix, t_mono)
+            q_after = np.array(self.hub.motion.q_present)
+            q = 0.5 * (q_before + q_after)
+            q.flags.writeable = False
+            capture = Capture(tuple(images), t_unix, t_mono, q)
+            for fn in self.on_capture:
+                fn(capture)
+        return capture
 
     def offer(self, capture: Capture, q_shown: np.ndarray) -> None:
         """A capture the runs service took (showing joints ``q_shown``): the next preview is made from it."""

@@ -330,7 +330,7 @@ class RunService:
                                  result.message if result.message not in ("", "ok") else "the estimator did not converge")
             self._save(job, status="done" if ok else "failed", phase="finished", timings=RunTimings(**timings),
                        finished_at=time.time(), message=why)
-            self._after(job, outcome)
+            self._after(job, outcome, capture)
         finally:
             if pending is not None:
                 pending.cancel()
@@ -402,10 +402,8 @@ class RunService:
         self._set_active(job, force=not job.run.options.track)
 
     def _capture(self) -> tuple[Capture, np.ndarray]:
-        q_before = np.array(self.hub.motion.q_present)
         cap = self.previews.capture()
-        q_after = np.array(self.hub.motion.q_present)
-        return cap, 0.5 * (q_before + q_after)
+        return cap, np.array(cap.q_measured)
 
     def _wait_settled(self, job: _Job, *, at: np.ndarray | None = None, within: float = GOAL_TOLERANCE) -> None:
         """Until the motion service reports the robot at its goal and still (or the timeout);
@@ -482,7 +480,7 @@ class RunService:
         if not job.run.options.track:  # a tracking run's next capture is the next preview (with this estimate)
             self.previews.refresh()
 
-    def _after(self, job: _Job, outcome: estimators.EstimateOutcome | None) -> None:
+    def _after(self, job: _Job, outcome: estimators.EstimateOutcome | None, capture: Capture | None = None) -> None:
         """A finished run's consequences: a joints run asked for may become the reference."""
         run = job.run
         if run.kind != "joints" or not run.options.set_reference or run.status != "done" or outcome is None:
@@ -501,7 +499,7 @@ class RunService:
         model_est = outcome.model_estimate
         warning = f"{hung}: tared forces are measured from a loaded shape" if hung else ""
         ref = Reference(run.id, view.record.captured_at or time.time(), ro(view.record.q()), view.q_at_capture,
-                        warning, model_est, self.hub.setup.version)
+                        warning, model_est, self.hub.setup.version, capture=capture, method=run.method)
         self._publish(reference=ref)
         if warning:
             self._save(job, message=f"reference set, but: {warning}")

@@ -94,6 +94,9 @@ class Settings:
     """Loopback port of viser's own server behind the proxy; 0: any free port."""
     enable_scene: bool = True
     """Start the viser scene (tests of the bare API switch it off)."""
+    foxglove_port: int | None = None
+    """Loopback port of a live Foxglove WebSocket (foxglove-sdk) with the recording's topics;
+    None: none."""
 
     def __post_init__(self) -> None:
         if not (0 <= int(self.port) <= 65535):
@@ -110,6 +113,8 @@ class Settings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a positive number, got {v!r}")
+        if self.foxglove_port is not None and not (0 <= int(self.foxglove_port) <= 65535):
+            raise ValueError(f"foxglove_port: expected 0..65535, got {self.foxglove_port!r}")
         for h in self.allowed_hosts:
             if not h or any(c in h for c in "/@ ") or h.startswith("*"):
                 raise ValueError(f"allowed_hosts: {h!r} is not a host name (a name or address, no port, no wildcard)")
@@ -133,6 +138,11 @@ class Settings:
     @property
     def db_path(self) -> Path:
         return self.data_dir / "runs.sqlite3"
+
+    @property
+    def recordings_dir(self) -> Path:
+        """Where recordings are kept (``ID.mcap`` and ``ID.json``)."""
+        return self.data_dir / "recordings"
 
     @property
     def saved_calibration_path(self) -> Path:

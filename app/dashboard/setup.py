@@ -47,6 +47,11 @@ class Setup:
     calibration_entry: dict | None = None
     """The calibration file's ``calibration`` entry (how the cameras were calibrated; with a
     fixture their poses are registered to the robot's frame: :func:`registered_to_robot`)."""
+    truth: Any = None
+    """Simulated setup only: ``() -> (q, force, moment) | None``, what the latest frames
+    really show (recordings keep it to score estimates); None on a real robot."""
+    replay: Any = None
+    """A replay of a recording (:class:`app.dashboard.replay.Replay`): nothing commands a robot."""
 
 
 def load_calibration(settings: Settings, fallback: list[Camera] | None,
@@ -148,6 +153,7 @@ def _simulated(settings: Settings, config: RobotConfig) -> Setup:
         estimators_unavailable=estimators_unavailable(),
         description=f"simulated robot and the twin's cameras (seed {settings.twin_seed})",
         board_holder=SimulatedBoardHolder(world, seed=settings.twin_seed),
+        truth=world.last_exposure,
     )
 
 

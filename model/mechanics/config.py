@@ -281,9 +281,14 @@ def load_config(path: str | Path | None) -> RobotConfig:
     return from_dict(table)
 
 
+def config_to_toml(config: RobotConfig) -> str:
+    """A configuration as the TOML text (a ``[robot]`` table) that :func:`load_config` reads."""
+    return tomli_w.dumps({"robot": to_dict(validate(config))})
+
+
 def save_config(config: RobotConfig, path: str | Path) -> None:
     """Write a configuration as TOML (a ``[robot]`` table) that :func:`load_config` reads."""
-    Path(path).write_text(tomli_w.dumps({"robot": to_dict(validate(config))}), encoding="utf-8")
+    Path(path).write_text(config_to_toml(config), encoding="utf-8")
 
 
 DEFAULT_CONFIG = RobotConfig()

@@ -1,0 +1,58 @@
+"""A recording (``/api/recordings``): what may be asked for, and what is told about one."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from .common import Public, Strict
+
+ImageEncoding = Literal["jpeg", "png"]
+RecordingStatus = Literal["recording", "done", "interrupted", "removed"]
+RECORDING_MAX_S = 3600.0
+DEFAULT_MAX_BYTES = 4 * 1024**3
+MIN_BYTES = 1024 * 1024
+
+
+class RecordingCreate(Strict):
+    """``POST /api/recordings``: one MCAP file in the data directory (docs/recording.md)."""
+
+    duration_s: float = Field(60.0, gt=0, le=RECORDING_MAX_S, description="the recording ends after this [s]")
+    max_bytes: int = Field(DEFAULT_MAX_BYTES, ge=MIN_BYTES, le=1024**4,
+                           description="the recording ends before the file grows past this [bytes]")
+    image_encoding: ImageEncoding = Field("jpeg", description="camera frames as JPEG (about 12 ms and 120 kB a "
+                                                               "full-resolution frame) or lossless PNG (about "
+                                                               "170 ms and 1.6 MB: frames drop at camera rate)")
+    jpeg_quality: int = Field(90, ge=50, le=100, description="JPEG quality (image_encoding jpeg)")
+
+
+class RecordingPublic(Public):
+    """One recording: its file, where it stands, what it holds."""
+
+    id: str
+    status: RecordingStatus
+    file: str
+    """The file's name in the data directory's ``recordings/`` folder."""
+    download_url: str
+    started_at: float
+    """Unix time [s]."""
+    finished_at: float | None = None
+    elapsed_s: float
+    duration_s: float
+    max_bytes: int
+    bytes: int
+    image_encoding: ImageEncoding
+    messages: dict[str, int] = Field(default_factory=dict)
+    """Messages written per topic."""
+    dropped: dict[str, int] = Field(default_factory=dict)
+    """Items dropped per kind because the writer fell behind (never the control loop's wait)."""
+    stop_reason: str = ""
+
+
+class RecordingsPublic(Public):
+    data: list[RecordingPublic]
+    count: int
+
+
+__all__ = ["ImageEncoding", "RecordingCreate", "RecordingPublic", "RecordingStatus", "RecordingsPublic"]
