@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "app.cli.bench",
     "app.cli.analysis",
     "app.cli.serve",
+    "app.cli.record",
+    "app.cli.replay",
     "app.cli.hardware",
     "app.cli.vision",
 )

@@ -37,9 +37,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     kinds = p.add_subparsers(dest="kind", metavar="KIND")
     kinds.required = True
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--images", nargs="+", required=True, metavar="IMAGE",
+    source = common.add_mutually_exclusive_group(required=True)
+    source.add_argument("--images", nargs="+", metavar="IMAGE",
                         help="one image per camera, in the calibration file's order")
-    common.add_argument("--calib", required=True, metavar="CAMS.json", help="camera calibration (design.md s. 5)")
+    source.add_argument("--recording", metavar="FILE.mcap",
+                        help="estimate every capture of a recording again, offline (docs/recording.md): "
+                             "-o OUT.csv or OUT.mcap; its calibration and robot configuration unless --calib / "
+                             "--config replace them")
+    common.add_argument("--calib", metavar="CAMS.json",
+                        help="camera calibration (design.md s. 5); required with --images")
+    common.add_argument("-o", "--output", metavar="OUT",
+                        help="with --recording: the estimates as CSV (one row per capture) or MCAP (.mcap)")
     common.add_argument("--config", help="robot configuration (TOML), e.g. a calibrated one; default: nominal")
     common.add_argument("--uncertainty", metavar="ROBOT.uncertainty.json",
                         help="what the model calibration of --config and --calib left of the model's errors "
@@ -57,7 +65,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a hint [deg], e.g. the commanded joints (default: none, the whole joint box is searched)")
     j.set_defaults(func=_joints)
     f = kinds.add_parser("force", parents=[common], help="external force on the platform at fixed joints")
-    f.add_argument("--q-deg", nargs=3, type=float, required=True, metavar=("Q1", "Q2", "Q3"), help="joint angles [deg]")
+    f.add_argument("--q-deg", nargs=3, type=float, metavar=("Q1", "Q2", "Q3"),
+                   help="joint angles [deg] (required with --images)")
     f.add_argument("--z-only", action="store_true", help="estimate fz alone (the paper)")
     f.add_argument("--reference-images", nargs="+", metavar="IMAGE",
                    help="images of the unloaded robot at the same joints: the joints are estimated from them "
@@ -67,6 +76,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _setup(args):
+    if args.calib is None:
+        raise InvalidRequest("--calib: the cameras' calibration is needed with --images")
     cams = load_cameras(args.calib)
     config = load_config(args.config)
     check_cameras_see_robot(cams, config)
@@ -127,6 +138,8 @@ def _print_readable(r: Estimate) -> None:
 
 
 def _joints(args) -> int:
+    if args.recording:
+        return _recording(args, "joints")
     q0 = None
     if args.q0_deg is not None:
         _finite("--q0-deg", args.q0_deg)
@@ -137,6 +150,10 @@ def _joints(args) -> int:
 
 
 def _force(args) -> int:
+    if args.recording:
+        return _recording(args, "force")
+    if args.q_deg is None:
+        raise InvalidRequest("--q-deg: the joints are needed with --images")
     _finite("--q-deg", args.q_deg)
     cams, config, images = _setup(args)
     options = _options(args, len(cams))
@@ -151,3 +168,57 @@ def _force(args) -> int:
     est = estimate_force(images, cams, config, q, method=args.method, z_only=args.z_only, reference=ref,
                          free_joints=args.free_joints, options=options)
     return _finish(Estimate.from_force(est, z_only=args.z_only), args, ref.time_s if ref is not None else 0.0)
+
+
+def _recording(args, kind: str) -> int:
+    """Every capture of a recording estimated again (:mod:`app.recording.offline`)."""
+    import time
+
+    from app.recording import reader as R
+    from app.recording.offline import Output, reestimate, score
+
+    if args.output is None:
+        raise InvalidRequest("-o: with --recording, the estimates go to a file (OUT.csv or OUT.mcap)")
+    for flag in ("q_deg", "q0_deg", "reference_images"):
+        if getattr(args, flag, None):
+            raise InvalidRequest(f"--{flag.replace('_', '-')}: not with --recording (the recording has the joints "
+                                 "and the reference)")
+    info = R.summarize(args.recording)
+    config, cams, _ = R.recording_setup(info, calib=args.calib, config=args.config)
+    options = _options(args, len(cams))
+    total = info.counts.get("/captures", 0)
+    out = Output(args.output, kind)
+    results = []
+    t0 = time.perf_counter()
+    try:
+        for r in reestimate(args.recording, kind, method=args.method, cameras=cams, config=config, options=options,
+                            z_only=bool(getattr(args, "z_only", False))):
+            out.add(r)
+            results.append(r)
+            if not args.json:
+                print(f"\r{len(results)}/{total} captures", end="", file=sys.stderr, flush=True)
+    finally:
+        out.close()
+    elapsed = time.perf_counter() - t0
+    times = [r.time for r in results]
+    span = (times[-1] - times[0]) if len(times) > 1 else 0.0
+    summary = {"recording": str(args.recording), "kind": kind, "method": args.method, "output": str(args.output),
+               "captures": len(results), "time_s": elapsed,
+               "rate_hz": len(results) / elapsed if elapsed > 0 else None,
+               "recorded_rate_hz": (len(results) - 1) / span if span > 0 else None,
+               "reliable": sum(r.estimate.reliable for r in results), "cut": info.cut,
+               "truth": score(results, kind)}
+    if args.json:
+        json.dump(summary, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print(file=sys.stderr)
+        rate = "" if summary["rate_hz"] is None else f", {summary['rate_hz']:.1f} per s"
+        print(f"wrote {args.output}: {len(results)} {kind} estimates ({summary['reliable']} reliable) in "
+              f"{elapsed:.1f} s{rate}")
+        t = summary["truth"]
+        if t.get("with_truth") and kind == "joints":
+            print(f"against the twin's truth: mean {t['mean_abs_deg']:.4f} deg, max {t['max_abs_deg']:.4f} deg")
+        elif t.get("with_truth"):
+            print(f"against the twin's truth: mean {t['mean_abs_n'] * 1e3:.2f} mN, max {t['max_abs_n'] * 1e3:.2f} mN")
+    return 0

@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sim-force", type=float, nargs=3, default=None, metavar=("FX", "FY", "FZ"), help="force on the simulated sphere [N], e.g. 0 0 -0.3 for a 30.6 g mass")
     p.add_argument("--camera-rate", type=float, default=None, metavar="HZ", help="live camera previews per second at most (default 3)")
     p.add_argument("--viser-port", type=int, default=None, help="loopback port of viser behind the proxy (default: any free port)")
+    p.add_argument("--foxglove-port", type=int, default=None, metavar="N",
+                   help="also stream the recording's topics live to Foxglove on 127.0.0.1:N (foxglove-sdk; "
+                        "default: off)")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
     p.set_defaults(func=_run)
 
@@ -63,12 +66,11 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         sim_force=tuple(args.sim_force) if args.sim_force else None,
         viser_port=args.viser_port,
         camera_rate_hz=args.camera_rate,
+        foxglove_port=args.foxglove_port,
     )
 
 
 def _run(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from app.dashboard.main import create_app
     from app.dashboard.setup import build_setup, check_store
 
@@ -81,19 +83,27 @@ def _run(args: argparse.Namespace) -> int:
     print(f"trirod serve: data directory {settings.data_dir}", flush=True)
     print(f"trirod serve: {'simulated robot' if settings.simulated else 'robot on ' + str(settings.serial_port)}", flush=True)
     print(f"trirod serve: dashboard http://{shown}:{settings.port}  (API docs /docs, 3-D view /viser/)", flush=True)
+    if settings.foxglove_port is not None:
+        print(f"trirod serve: Foxglove live ws://127.0.0.1:{settings.foxglove_port}", flush=True)
     if not is_loopback(settings.host):
         reads = "state-changing requests need the token" if settings.anonymous_read else \
             "every request but the page and /api/health needs the token"
         print(f"trirod serve: not on loopback: {reads}", flush=True)
-    app = create_app(settings, setup=setup)
+    run_uvicorn(create_app(settings, setup=setup), settings, args.log_level)
+    return 0
+
+
+def run_uvicorn(app, settings: Settings, log_level: str) -> None:
+    """Serve ``app`` until stopped (the dashboard's one port: page, API and the 3-D view)."""
+    import uvicorn
+
     uvicorn.run(
         app,
         host=settings.host,
         port=settings.port,
-        log_level=args.log_level,
+        log_level=log_level,
         ws_max_size=64 * 1024 * 1024,
         ws_per_message_deflate=False,
         timeout_graceful_shutdown=3,
     )
     sys.stdout.flush()
-    return 0

@@ -168,6 +168,8 @@ class HealthPublic(Public):
     """The server's data directory; null for a caller without the token when one is needed."""
     view: str
     """The 3-D view: 'at /viser/' or why not."""
+    replay: str | None = None
+    """The recording this server replays (``trirod replay``: nothing commands a robot); null: live."""
 
 
 class FieldError(Public):

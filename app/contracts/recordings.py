@@ -55,4 +55,27 @@ class RecordingsPublic(Public):
     count: int
 
 
-__all__ = ["ImageEncoding", "RecordingCreate", "RecordingPublic", "RecordingStatus", "RecordingsPublic"]
+__all__ = ["ImageEncoding", "RecordingCreate", "RecordingPublic", "RecordingStatus", "RecordingsPublic",
+           "ReplayControl", "ReplayPublic"]
+
+
+class ReplayControl(Strict):
+    """``PUT /api/replay``: any of play/pause, speed, position."""
+
+    playing: bool | None = None
+    speed: float | None = Field(None, gt=0, le=10.0, description="times the recorded pace")
+    position_s: float | None = Field(None, ge=0, description="seconds from the recording's start")
+
+
+class ReplayPublic(Public):
+    """A replayed recording and its clock."""
+
+    file: str
+    duration_s: float
+    position_s: float
+    playing: bool
+    speed: float
+    started_at: float
+    """Unix time of the recording's start [s]."""
+    frames: int
+    servo_readings: int

@@ -33,6 +33,8 @@ log = logging.getLogger("trirod.devices")
 class HardwareRobot:
     """:class:`~app.dashboard.interfaces.RobotDriver` over a ``hardware.Robot``."""
 
+    replayed = False
+
     def __init__(self, robot, name: str) -> None:
         self.robot = robot
         self.name = name

@@ -40,6 +40,9 @@ class RobotDriver(Protocol):
     """Short description shown in the UI (e.g. 'simulated XM430 x3')."""
     simulated: bool
     """True when the robot is the simulator (its load can be set: :meth:`set_external_load`)."""
+    replayed: bool
+    """True when the joints come from a recording (``trirod replay``): nothing is commanded, the
+    goal and the setpoint follow the recorded joints."""
 
     def read(self) -> ServoReading:
         """A fresh reading. Raises a ``TriRodError`` when the bus does not answer."""

@@ -30,7 +30,7 @@ from app.version import package_version
 from . import viser_proxy
 from .access import SAFE_METHODS, AccessGuard, AccessRule
 from .api.routes import calibration, cameras, estimations, force, health, joints, platform, simulation, state, stop
-from .api.routes import camera_calibration, model_calibration, recordings
+from .api.routes import camera_calibration, model_calibration, recordings, replay
 from .calibration import CalibrationService
 from .calibration_sessions import CalibrationSessions
 from .force import ForceStream
@@ -108,6 +108,14 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             hub, motion, previews, app.state.calibration, settings, board_holder=built.board_holder,
             estimators_unavailable=built.estimators_unavailable)
         app.state.setup_description = built.description
+        app.state.replay = built.replay
+        replay_watch = None
+        if built.replay is not None:  # new previews whenever the replay's clock reaches other frames
+            import threading
+
+            replay_watch = threading.Event()
+            threading.Thread(target=built.replay.watch, args=(previews.refresh, replay_watch),
+                             name="trirod-replay", daemon=True).start()
         app.state.shutdown = asyncio.Event()
         app.state.viser_port = None
         app.state.view_running = False
@@ -121,6 +129,8 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             yield
         finally:
             app.state.shutdown.set()
+            if replay_watch is not None:
+                replay_watch.set()
             if scene is not None:
                 scene.close()
             if server is not None:
@@ -148,6 +158,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     app.state.access = access = AccessRule.from_settings(settings)
     app.state.viser_port = None
     app.state.started = False
+    app.state.replay = None
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -161,7 +172,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     _install_error_handlers(app)
     for module in (health, state, joints, platform, estimations, cameras, calibration, stop, simulation, force):
         app.include_router(module.router)
-    for module in (camera_calibration, model_calibration, recordings):
+    for module in (camera_calibration, model_calibration, recordings, replay):
         app.include_router(module.router)
     app.include_router(proxy)
 

@@ -461,6 +461,8 @@ class MotionService:
                     self._latch(f"the servo bus was lost ({what})", "bus")
             return self._reading
         self._note_good_reading(reading)
+        if self.robot.replayed:  # a recording's joints: the goal and setpoint of then are the joints
+            self._q_goal, self._q_set = reading.q.copy(), reading.q.copy()
         if reading.stopped and not self._stopped:  # the servo layer stopped on its own: say so, hold
             self._latch(reading.stop_reason or "stopped by the servo layer", "servo")
         for fn in self.on_reading:

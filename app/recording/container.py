@@ -59,6 +59,9 @@ class McapFile:
         self._schemas: dict[str, int] = {}
         self._pending = 0
         """Message bytes in the chunk not yet written."""
+        self._summary = 512
+        self._chunks = 0
+        """What closing the file will add: the schemas and channels again, the indexes, the footer."""
         self._chunk_size = int(chunk_size)
         self._flush_period = float(flush_period_s)
         self._last_flush = time.monotonic()
@@ -71,6 +74,12 @@ class McapFile:
         """Bytes in the file now plus those of the chunk in progress [bytes]."""
         return self._out.count + self._pending
 
+    @property
+    def size_when_closed(self) -> int:
+        """:attr:`size` plus what closing adds (the summary), about [bytes]: a size limit holds."""
+        # an incompressible chunk grows a little in LZ4's framing: 1 % and a header a chunk
+        return self._out.count + self._pending * 101 // 100 + self._summary + 64 * (1 + self._chunks)
+
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
@@ -78,8 +87,10 @@ class McapFile:
             sid = self._schemas.get(schema.name + schema.encoding)
             if sid is None:
                 sid = self._writer.register_schema(schema.name, schema.encoding, schema.data)
+                self._summary += len(schema.data) + len(schema.name) + 64
                 self._schemas[schema.name + schema.encoding] = sid
             cid = self._channels[topic] = self._writer.register_channel(topic, schema.message_encoding, sid)
+            self._summary += 2 * len(topic) + 128  # the channel again, its statistics and index offsets
         return cid
 
     def write(self, topic: str, log_time_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
@@ -88,9 +99,10 @@ class McapFile:
                                  sequence=self.counts[topic])
         with self._lock:
             self.counts[topic] += 1
-        self._pending += len(data) + 31 + len(topic)
+        self._pending += len(data) + 31 + 16  # the message record and its index entry
         if self._pending > self._chunk_size:
             self._pending = 0  # the writer has just written the chunk out
+            self._chunks += 1
         if time.monotonic() - self._last_flush >= self._flush_period:
             self.flush()
 
@@ -108,6 +120,8 @@ class McapFile:
 
     def flush(self) -> None:
         """Write the chunk in progress and hand everything to the operating system."""
+        if self._pending:
+            self._chunks += 1
         self._writer.flush()
         self._pending = 0
         self._last_flush = time.monotonic()

@@ -162,7 +162,7 @@ class RecordingWriter:
         f, lim = self._file, self._file_limits
         if f is None or lim is None:
             return
-        if f.size >= lim.max_bytes:
+        if f.size_when_closed >= lim.max_bytes:
             self._end("the size limit was reached")
         elif time.monotonic() >= lim.deadline:
             self._end("the duration was reached")
@@ -179,6 +179,10 @@ class RecordingWriter:
         f = self._file
         now = time.time_ns()
         for topic, t_ns, data in messages:
+            lim = self._file_limits
+            if f is not None and lim is not None and f.size_when_closed + len(data) + 64 > lim.max_bytes:
+                self._end("the size limit was reached")  # this message would take the file past it
+                f = None
             if f is not None:
                 try:
                     f.write(topic, t_ns, data, now)

@@ -63,6 +63,15 @@ async def require_token(request: Request,
         )
 
 
+async def refuse_in_replay(request: Request) -> None:
+    """The routes that command the robot answer 409 in a replay (``trirod replay``): there
+    the servos are a file."""
+    if request.app.state.replay is not None:
+        from ..replay import REPLAY_REFUSAL
+
+        raise HTTPException(status_code=409, detail=REPLAY_REFUSAL)
+
+
 HubDep = Annotated[Hub, Depends(get_hub)]
 MotionDep = Annotated[MotionService, Depends(get_motion)]
 PreviewsDep = Annotated[PreviewService, Depends(get_previews)]
@@ -71,3 +80,5 @@ StoreDep = Annotated[RunStore, Depends(get_store)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 TokenDep = Annotated[None, Depends(require_token)]
 AccessDep = Annotated[AccessRule, Depends(get_access)]
+CommandsRobotDep = Annotated[None, Depends(refuse_in_replay)]
+"""A route that commands the robot (moves it, stops it, loads it): 409 in a replay."""

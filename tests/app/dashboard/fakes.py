@@ -15,6 +15,7 @@ class FakeRobot:
     """Three joints that follow their goal at ``speed`` [rad/s]; faults on demand."""
 
     name = "fake robot"
+    replayed = False
 
     def __init__(self, q0=(0.0, 0.0, 0.0), *, speed: float = 10.0, simulated: bool = True) -> None:
         self.simulated = simulated

@@ -28,4 +28,5 @@ async def health(hub: HubDep, previews: PreviewsDep, runs: RunsDep, settings: Se
         auth_required=settings.auth_required, read_requires_token=settings.read_requires_token,
         data_dir=str(settings.data_dir) if trusted else None,
         view="at /viser/" if request.app.state.view_running else "disabled",
+        replay=None if request.app.state.replay is None else request.app.state.replay.path.name,
     )

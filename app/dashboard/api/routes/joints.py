@@ -6,7 +6,7 @@ from fastapi import APIRouter
 
 from app.contracts.commands import JointsAccepted, JointsCommand
 
-from ..deps import MotionDep, TokenDep
+from ..deps import CommandsRobotDep, MotionDep, TokenDep
 from ._common import await_service, errors
 
 router = APIRouter(prefix="/api/joints", tags=["joints"])
@@ -15,7 +15,8 @@ router = APIRouter(prefix="/api/joints", tags=["joints"])
 @router.put("", response_model=JointsAccepted,
             responses=errors(401, 409, 413, 422, 503, e409="refused: unsafe path (the limit is named), stopped, "
                                                           "bus lost"))
-async def put_joints(body: JointsCommand, motion: MotionDep, _auth: TokenDep) -> JointsAccepted:
+async def put_joints(body: JointsCommand, motion: MotionDep, _auth: TokenDep,
+                     _robot: CommandsRobotDep) -> JointsAccepted:
     """Move to a joint goal. Checked first (finite, inside the joint box, the straight path
     from the present joints inside the model's safe region: stress below yield / safety
     factor and a stable equilibrium); a refusal leaves the robot where it is and names how

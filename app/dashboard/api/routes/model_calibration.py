@@ -10,7 +10,7 @@ from app.contracts.calibration import (
     ModelCalibrationPublic,
 )
 
-from ..deps import TokenDep
+from ..deps import CommandsRobotDep, TokenDep
 from ._calibration_common import SessionsDep, call
 from ._common import errors
 
@@ -22,9 +22,10 @@ NO_RUN = "no model calibration run"
 @router.post("", response_model=ModelCalibrationPublic, status_code=status.HTTP_201_CREATED,
              responses=errors(401, 409, 413, 422, 503,
                               e409="a pose outside the joint box, the robot stopped, a run or a camera calibration "
-                                   "session under way, a load hanging on the simulated sphere (hang = ask)",
+                                   "session under way, a load hanging on the simulated sphere (hang = ask), a replay",
                               e503="no cameras or no estimators"))
-def start_run(body: ModelCalibrationCreate, sessions: SessionsDep, _auth: TokenDep) -> ModelCalibrationPublic:
+def start_run(body: ModelCalibrationCreate, sessions: SessionsDep, _auth: TokenDep,
+              _robot: CommandsRobotDep) -> ModelCalibrationPublic:
     """Start a model calibration run: the robot moves through the poses (each move checked as a
     joint command is; the run fails with the reason if one is refused), captures each unloaded,
     hangs the known mass at the poses with ``load`` (the simulated robot itself; a real robot,

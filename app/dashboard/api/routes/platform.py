@@ -11,7 +11,7 @@ from app.contracts.runs import RunCreated
 
 from ...motion import Refused
 from ...platform import plan_platform_move
-from ..deps import HubDep, MotionDep, RunsDep, TokenDep
+from ..deps import CommandsRobotDep, HubDep, MotionDep, RunsDep, TokenDep
 from ._common import await_service, errors, refused_to_http
 
 router = APIRouter(prefix="/api/platform", tags=["platform"])
@@ -21,7 +21,8 @@ router = APIRouter(prefix="/api/platform", tags=["platform"])
             responses=errors(401, 409, 413, 422, 503,
                              e409="refused: outside the workspace or the safe region (the nearest safe point is "
                                   "named), stopped, bus lost"))
-async def put_platform(body: PlatformCommand, motion: MotionDep, hub: HubDep, _auth: TokenDep) -> PlatformAccepted:
+async def put_platform(body: PlatformCommand, motion: MotionDep, hub: HubDep, _auth: TokenDep,
+                       _robot: CommandsRobotDep) -> PlatformAccepted:
     """Move the sphere's centre to a point (inverse kinematics of the nominal model): by default
     along the straight line, every 0.5 mm step checked inside the safe region. The same joint
     path check as ``PUT /api/joints`` guards every waypoint; a refusal leaves the robot where it is."""
@@ -38,8 +39,9 @@ async def put_platform(body: PlatformCommand, motion: MotionDep, hub: HubDep, _a
 
 
 @router.post("/corrected", response_model=RunCreated, status_code=status.HTTP_201_CREATED,
-             responses=errors(401, 413, 422, 429, 503, e503="no cameras"))
-def corrected(body: PositionCreate, runs: RunsDep, _auth: TokenDep) -> RunCreated:
+             responses=errors(401, 409, 413, 422, 429, 503, e409="a replay cannot command a robot",
+                              e503="no cameras"))
+def corrected(body: PositionCreate, runs: RunsDep, _auth: TokenDep, _robot: CommandsRobotDep) -> RunCreated:
     """Put the real sphere at a point with the cameras closing the loop: an open-loop move by the
     model's inverse kinematics, then moves with the goal corrected by the error the cameras
     measure (the sphere's outline), until within ``tolerance_m`` or ``max_corrections``. A run:

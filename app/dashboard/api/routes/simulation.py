@@ -4,7 +4,7 @@ from fastapi import APIRouter
 
 from app.contracts.commands import SimulationLoad, SimulationPublic
 
-from ..deps import HubDep, MotionDep, TokenDep
+from ..deps import CommandsRobotDep, HubDep, MotionDep, TokenDep
 from ._common import await_service, errors
 
 router = APIRouter(prefix="/api/simulation", tags=["simulation"])
@@ -19,7 +19,8 @@ def get_simulation(hub: HubDep) -> SimulationPublic:
 
 @router.put("/load", response_model=SimulationPublic,
             responses=errors(401, 409, 413, 422, 503, e409="the robot is not simulated"))
-async def put_load(body: SimulationLoad, motion: MotionDep, _auth: TokenDep) -> SimulationPublic:
+async def put_load(body: SimulationLoad, motion: MotionDep, _auth: TokenDep,
+                   _robot: CommandsRobotDep) -> SimulationPublic:
     """Hang a load on the simulated sphere (e.g. ``[0, 0, -0.3]``: a 30.6 g mass): the servos and
     the twin's images follow it, the estimators do not know it (the paper's load experiment)."""
     force = await await_service(motion.set_sim_load(body.force_n))
