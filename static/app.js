@@ -404,8 +404,77 @@ function startCameras(list) {
   }
 }
 
+// ---------------------------------------------------------------- recording (an MCAP file per recording)
+let recordingId = null, recPoll = null;
+function showRecording(r) {
+  const on = r && r.status === "recording";
+  recordingId = on ? r.id : null;
+  setProp($("btn-record"), "className", on ? "secondary on" : "secondary");
+  setText($("btn-record"), on ? "\u25A0 Stop rec" : "\u25CF Record");
+  setProp($("rec-status"), "hidden", !r);
+  if (!r) return;
+  const t = Math.round(r.elapsed_s), mb = (r.bytes / 1e6).toFixed(1);
+  const dropped = Object.values(r.dropped || {}).reduce((a, v) => a + v, 0);
+  setText($("rec-status"), on ? `REC ${Math.floor(t / 60)}:${String(t % 60).padStart(2, "0")} ${mb} MB` +
+    (dropped ? `, ${dropped} dropped` : "") : `saved ${r.file} (${mb} MB)`);
+  setProp($("rec-status"), "className", on ? "pill bad" : "pill");
+  setProp($("rec-status"), "title", on ? "recording into the data directory" : `${r.stop_reason}; ${r.download_url}`);
+}
+async function pollRecording() {
+  if (!recordingId) return;
+  try {
+    const r = await api("GET", "/api/recordings/" + recordingId);
+    showRecording(r);
+    if (r.status === "recording") { recPoll = setTimeout(pollRecording, 1000); }
+  } catch (e) { setText($("rec-status"), "recording: " + e.message); }
+}
+$("btn-record").addEventListener("click", async () => {
+  clearTimeout(recPoll);
+  try {
+    if (recordingId) { showRecording(await api("DELETE", "/api/recordings/" + recordingId)); return; }
+    showRecording(await api("POST", "/api/recordings", { duration_s: parseFloat($("rec-duration").value) }));
+    recPoll = setTimeout(pollRecording, 1000);
+  } catch (e) { setProp($("rec-status"), "hidden", false); setText($("rec-status"), "cannot record: " + e.message); }
+});
+async function loadRecordings() {  // a recording started elsewhere (another page, trirod record) shows here too
+  try {
+    const list = await api("GET", "/api/recordings");
+    const running = list.data.find((r) => r.status === "recording");
+    if (running) { showRecording(running); recPoll = setTimeout(pollRecording, 1000); }
+  } catch (e) { /* recordings are optional */ }
+}
+
+// ---------------------------------------------------------------- replay (trirod replay FILE)
+let seeking = false;
+function showReplay(s) {
+  $("replay-seek").max = s.duration_s.toFixed(2);
+  if (!seeking) setProp($("replay-seek"), "value", s.position_s.toFixed(2));
+  setText($("replay-pos"), `${s.position_s.toFixed(1)} / ${s.duration_s.toFixed(1)} s`);
+  setText($("replay-play"), s.playing ? "\u275A\u275A" : "\u25B6");
+  setProp($("replay-play"), "title", s.playing ? "pause" : "play");
+}
+function replayControl(body) { return api("PUT", "/api/replay", body).then(showReplay).catch((e) => setText($("replay-pos"), e.message)); }
+function startReplay(file) {
+  $("replay-bar").hidden = false;
+  setText($("replay-file"), "REPLAY " + file);
+  // a replay commands no robot: its motion controls go
+  for (const id of ["btn-stop", "record-box", "sim-row"]) $(id).hidden = true;
+  for (const el of document.querySelectorAll("#card-joints .joint, #card-joints .jog, #card-joints .target")) el.hidden = true;
+  setText($("joint-msg"), "a replay: the joints are those of the recording");
+  $("replay-play").addEventListener("click", async () => {
+    const s = await api("GET", "/api/replay");
+    replayControl({ playing: !s.playing });
+  });
+  $("replay-seek").addEventListener("input", () => { seeking = true; });
+  $("replay-seek").addEventListener("change", () => { seeking = false; replayControl({ position_s: parseFloat($("replay-seek").value) }); });
+  $("replay-speed").addEventListener("change", () => replayControl({ speed: parseFloat($("replay-speed").value) }));
+  const poll = () => api("GET", "/api/replay").then(showReplay).catch(() => {}).finally(() => setTimeout(poll, 250));
+  poll();
+}
+
 async function main() {
   health = await api("GET", "/api/health");
+  if (health.replay) startReplay(health.replay);
   if (health.auth_required) {
     $("token-box").hidden = false;
     $("token").value = token();
@@ -424,7 +493,8 @@ async function main() {
   connectForceStream();
   try { startCameras(await api("GET", "/api/cameras")); } catch (e) { $("cam-msg").textContent = e.message; }
   refreshRuns();
+  if (!health.replay) loadRecordings();
   const sim = await api("GET", "/api/simulation");
-  if (sim.simulated) { $("sim-row").hidden = false; $("sim-fz").value = sim.force_n[2].toFixed(3); }
+  if (sim.simulated && !health.replay) { $("sim-row").hidden = false; $("sim-fz").value = sim.force_n[2].toFixed(3); }
 }
 main().catch((e) => { $("pill-mode").textContent = "error: " + e.message; $("pill-mode").className = "pill bad"; });
