@@ -85,6 +85,8 @@ class RecorderService:
         self._offset = time.time() - time.monotonic()
         self._capture_n = 0
         self._load_sidecars()
+        if live is not None:
+            live.advertise(T.topics_of([c.name for c in hub.setup.cameras]))
         hub.subscribe(self._on_part)
         motion.on_reading.append(self._on_reading)
         previews.on_capture.append(self._on_capture)

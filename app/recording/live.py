@@ -40,6 +40,11 @@ class FoxgloveLive:
                     self._channels[topic] = ch
         return ch
 
+    def advertise(self, topics) -> None:
+        """Offer these topics to Foxglove clients now (before their first message)."""
+        for topic in topics:
+            self._channel(topic)
+
     def wants(self, topic: str) -> bool:
         return self._channel(topic).has_sinks()
 

@@ -40,6 +40,12 @@ SCENE = "/scene"
 WORLD_FRAME = "world"
 
 
+def topics_of(cameras) -> list[str]:
+    """Every topic a recording of these cameras can have."""
+    per_camera = [f(c) for c in cameras for f in (image_topic, calibration_topic, reference_image_topic)]
+    return [SERVOS, FORCE, ESTIMATE_JOINTS, ESTIMATE_FORCE, EVENTS, CAPTURES, TRUTH, REFERENCE, TF, SCENE, *per_camera]
+
+
 def image_topic(camera: str) -> str:
     """A camera's frames (foxglove.CompressedImage, stamped with the capture time)."""
     return f"/cameras/{camera}/image"

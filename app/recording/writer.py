@@ -34,6 +34,9 @@ FRAME_QUEUE_LIMIT = 6
 
 
 class LiveSink(Protocol):
+    def advertise(self, topics) -> None:
+        """Offer these topics to live clients before their first message."""
+
     def wants(self, topic: str) -> bool:
         """A live client subscribes to ``topic`` (else nothing is built for it)."""
 
