@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import statistics
 import sys
 import time
@@ -59,6 +60,8 @@ import cv2
 import numpy as np
 
 from bench.common import machine_info, summary
+from model.errors import InvalidRequest
+from model.estimation import DEFAULT_METHOD
 from model import DEFAULT_CONFIG, load_config, solve
 from model.estimation import (GeomOptions, JointTracker, MIOptions, calibrate_model, estimate_force, estimate_joints,
                               table_for)
@@ -675,7 +678,40 @@ def _merge_failures(runs: list[dict]) -> dict[str, Any]:
     return res
 
 
+def run_recording(path: str, *, log) -> dict[str, Any]:
+    """Every capture of a twin recording estimated again (joints, and tared forces when it holds
+    an unloaded reference), scored against the truth recorded with each capture."""
+    from app.recording import reader as R
+    from app.recording import topics as T
+    from app.recording.offline import reestimate, score
+
+    info = R.summarize(path)
+    if not info.counts.get(T.TRUTH):
+        raise InvalidRequest(f"--recording: {path} holds no truth ({T.TRUTH}): only a recording of the twin "
+                             "(the simulated robot) can be scored")
+    config, cams, _ = R.recording_setup(info)
+    out: dict[str, Any] = {"recording": str(path), "captures": info.counts.get(T.CAPTURES, 0), "cut": info.cut}
+    kinds = ["joints"] + (["force"] if info.counts.get(T.REFERENCE) else [])
+    for kind in kinds:
+        t0 = time.perf_counter()
+        results = list(reestimate(path, kind, method=DEFAULT_METHOD, cameras=cams, config=config))
+        elapsed = time.perf_counter() - t0
+        times = [r.time for r in results]
+        out[kind] = {"estimates": len(results), "time_s": elapsed, "rate_hz": len(results) / elapsed if elapsed else None,
+                     "recorded_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 else None,
+                     "frame_s_median": float(np.median([r.estimate.time_s for r in results])) if results else None,
+                     **score(results, kind)}
+        log(f"{kind}: {json.dumps(out[kind])}")
+    return out
+
+
 def run(args) -> dict[str, Any]:
+    if getattr(args, "recording", None):
+        def log_(msg):
+            print(msg, file=sys.stderr, flush=True)
+
+        return {"benchmark": "estimation", "machine": machine_info(), "load_average": list(os.getloadavg()),
+                **run_recording(args.recording, log=log_)}
     quick = bool(getattr(args, "quick", False))
     base = int(getattr(args, "seed", 0))
     seeds = [base] if quick else [base, base + 1, base + 2]

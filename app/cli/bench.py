@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="fewer repeats (smoke run)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("-o", "--output", help="also write the JSON to this file")
+    p.add_argument("--recording", metavar="FILE.mcap",
+                   help="estimation: score the estimators on a recording of the twin (every capture estimated "
+                        "again offline against its recorded truth) instead of the rendered cases")
     p.add_argument("--case", action="append", metavar="CASE",
                    help="run only this case of the benchmark (repeatable; for benchmarks with cases, "
                         "listed in their module's CASES); default: all")
@@ -37,6 +40,8 @@ def _run(args: argparse.Namespace) -> int:
         if case not in cases:
             known = f"one of {', '.join(cases)}" if cases else "none (it has no cases)"
             raise InvalidRequest(f"--case: benchmark {args.name!r} has no case {case!r}; known: {known}")
+    if args.recording is not None and args.name != "estimation":
+        raise InvalidRequest(f"--recording: only for the estimation benchmark, not {args.name!r}")
     result = module.run(args)
     text = json.dumps(result, indent=2)
     print(text)

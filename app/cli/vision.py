@@ -26,6 +26,11 @@ A dataset folder (``trirod dataset make``)::
                          (with --mass-g M every pose is followed by a loaded sample:
                          ``mass_g`` and ``reference``, the index of the unloaded one)
     calibration/<cam>/   board views by the true cameras (with --calibration-views)
+
+``-o FILE.mcap`` writes the same samples in the recording format instead (docs/recording.md:
+one capture per sample with its index record, lossless PNG frames, the truth on ``/truth``,
+``cams.json`` and ``twin.json`` as attachments); ``trirod dataset convert DIR -o FILE.mcap``
+turns a folder into one. ``calibrate model --dataset`` and ``dataset show`` read both.
 """
 
 from __future__ import annotations
@@ -111,7 +116,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ds_sub = ds.add_subparsers(dest="what", metavar="WHAT")
     ds_sub.required = True
     m = ds_sub.add_parser("make", help="render twin image pairs with their truth")
-    m.add_argument("-o", "--output", required=True, help="folder to create")
+    m.add_argument("-o", "--output", required=True,
+                   help="folder to create, or a FILE.mcap: the recording format (docs/recording.md), lossless PNG")
     m.add_argument("--seed", type=int, default=0, help="twin seed (default 0)")
     m.add_argument("--count", type=int, default=3, help="random poses when no --q-deg (default 3)")
     m.add_argument("--q-deg", type=float, nargs=3, action="append", metavar=("Q1", "Q2", "Q3"),
@@ -133,8 +139,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--scale", type=float, default=1.0, help="image scale (0.5: 1280 x 960)")
     m.set_defaults(func=_make)
 
+    c = ds_sub.add_parser("convert", help="write a dataset folder again as an MCAP file (the recording format)")
+    c.add_argument("folder", help="a dataset folder (index.json)")
+    c.add_argument("-o", "--output", required=True, help="FILE.mcap to write")
+    c.set_defaults(func=_convert)
+
     s = ds_sub.add_parser("show", help="draw the model's projection over a sample (paper Fig. 10)")
-    s.add_argument("folder", help="a dataset folder")
+    s.add_argument("folder", help="a dataset folder or an MCAP file (a dataset or a recording)")
     s.add_argument("--sample", type=int, default=0, help="sample index (default 0)")
     s.add_argument("--q-deg", type=float, nargs=3, metavar=("Q1", "Q2", "Q3"),
                    help="model joint angles [deg] (default: the sample's true q)")
@@ -317,40 +328,16 @@ def _q_of(sample: dict, where: str) -> np.ndarray:
     return q
 
 
-def _sample_images(folder: Path, sample: dict, cams, where: str) -> list[np.ndarray]:
-    names = sample.get("images") or []
-    if len(names) != len(cams):
-        raise InvalidRequest(f"{where}: {len(names)} images but {len(cams)} cameras in the calibration")
-    images = []
-    for name, cam in zip(names, cams):
-        path = folder / name
-        if not path.is_file():
-            raise InvalidRequest(f"{where}: image not found: {path}")
-        img = read_gray(path)
-        if img.shape != (cam.height, cam.width):
-            raise InvalidRequest(f"{path}: image is {img.shape[1]}x{img.shape[0]}, "
-                                 f"camera {cam.name} of the calibration is {cam.width}x{cam.height}")
-        images.append(img)
-    return images
-
-
 def _calibrate_model(args: argparse.Namespace) -> int:
     from model import load_config, save_config
     from model.estimation import calibrate_model, uncertainty_to_dict
-    from model.imaging.camera import load_camera_file, registered_to_robot, save_cameras
+    from model.imaging.camera import registered_to_robot, save_cameras
 
-    folder = Path(args.dataset)
-    index_path = folder / "index.json"
-    if not index_path.is_file():
-        raise InvalidRequest(f"--dataset: {folder} is not a dataset folder (no index.json)")
-    try:
-        index = json.loads(index_path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise InvalidRequest(f"{index_path}: not valid JSON: {exc}") from None
-    samples = index.get("samples") if isinstance(index, dict) else None
-    if not isinstance(samples, list):
-        raise InvalidRequest(f"{index_path}: no list of samples")
-    cams, cams_extra = load_camera_file(args.calib or folder / index.get("calibration", "cams.json"))
+    from app.recording.dataset import open_dataset
+
+    ds = open_dataset(args.dataset, calib=args.calib)
+    samples, cams, cams_extra = ds.samples, ds.cameras, ds.cameras_extra
+    index_path = Path(ds.source.name)
     registered = registered_to_robot(cams_extra)
     refine_cameras = (not registered) if args.refine_cameras is None else bool(args.refine_cameras)
     config = load_config(args.config)
@@ -383,7 +370,7 @@ def _calibrate_model(args: argparse.Namespace) -> int:
         pairs_idx.append((ref, k))
 
     t0 = time.perf_counter()
-    imgs = {k: _sample_images(folder, samples[k], cams, f"samples[{k}]") for k in unloaded + loaded}
+    imgs = {k: ds.images(k) for k in unloaded + loaded}
     frames = [(imgs[k], qs[k]) for k in unloaded]
     g = np.asarray(config.gravity, float)
     pairs = [(imgs[u], imgs[k], qs[k], float(samples[k]["mass_g"]) * 1e-3 * g) for u, k in pairs_idx]
@@ -445,7 +432,12 @@ def _make(args: argparse.Namespace) -> int:
     if not (0 < args.scale <= 1):
         raise InvalidRequest(f"--scale: must be in (0, 1], got {args.scale}")
     out = Path(args.output)
-    if out.exists() and any(out.iterdir()):
+    as_mcap = out.suffix.lower() == ".mcap"
+    if as_mcap and out.exists():
+        raise InvalidRequest(f"--output: {out} exists")
+    if as_mcap and args.calibration_views:
+        raise InvalidRequest("--calibration-views: board views are written to a dataset folder only")
+    if not as_mcap and out.exists() and any(out.iterdir()):
         raise InvalidRequest(f"--output: {out} exists and is not empty")
     nominal = [c.scaled(args.scale) if args.scale != 1 else c for c in default_cameras()]
     twin = make_twin(args.seed, nominal_cameras=nominal)
@@ -466,20 +458,25 @@ def _make(args: argparse.Namespace) -> int:
         plan.append((q, force, 0.0, None))
         if args.mass_g > 0:
             plan.append((q, force + hanging, args.mass_g, len(plan) - 1))
-    out.mkdir(parents=True, exist_ok=True)
-    save_cameras(list(twin.nominal_cameras), out / "cams.json")
-    (out / "twin.json").write_text(json.dumps(twin.to_dict(), indent=2) + "\n", encoding="utf-8")
+    if as_mcap:
+        from app.recording.dataset import DatasetWriter
+
+        writer = DatasetWriter(out, twin.nominal_cameras, twin=twin.to_dict())
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        save_cameras(list(twin.nominal_cameras), out / "cams.json")
+        (out / "twin.json").write_text(json.dumps(twin.to_dict(), indent=2) + "\n", encoding="utf-8")
     index, eq, eqs = [], None, {}
     for k, (q, f, mass_g, ref) in enumerate(plan):
         eq = twin_equilibrium(twin, q, f, moment, initial=eq if ref is None else eqs[ref])
         eqs[k] = eq
         imgs = twin_images(twin, q, f, moment, rng=rng, equilibrium=eq)
         d = out / f"{k:03d}"
-        d.mkdir()
-        names = []
-        for cam, img in zip(twin.cameras, imgs):
-            cv2.imwrite(str(d / f"{cam.name}.png"), img)
-            names.append(f"{d.name}/{cam.name}.png")
+        names = [f"{d.name}/{cam.name}.png" for cam in twin.cameras]
+        if not as_mcap:
+            d.mkdir()
+            for cam, img in zip(twin.cameras, imgs):
+                cv2.imwrite(str(d / f"{cam.name}.png"), img)
         truth = {
             "q_rad": list(map(float, q)),
             "q_deg": list(map(float, np.degrees(q))),
@@ -494,11 +491,21 @@ def _make(args: argparse.Namespace) -> int:
         if mass_g:
             truth["mass_g"] = float(mass_g)
             truth["reference"] = ref  # the unloaded sample at the same joints
-        (d / "truth.json").write_text(json.dumps(truth, indent=1) + "\n", encoding="utf-8")
-        index.append({k2: truth[k2] for k2 in ("q_rad", "q_deg", "force_n", "moment_nm", "images", "mass_g",
-                                               "reference") if k2 in truth})
+        record = {k2: truth[k2] for k2 in ("q_rad", "q_deg", "force_n", "moment_nm", "images", "mass_g",
+                                           "reference") if k2 in truth}
+        if as_mcap:
+            del record["images"]
+            writer.add(imgs, record, {k2: truth[k2] for k2 in ("q_rad", "force_n", "moment_nm", "platform_position_m",
+                                                               "platform_rotation_vector", "rods_m")})
+        else:
+            (d / "truth.json").write_text(json.dumps(truth, indent=1) + "\n", encoding="utf-8")
+        index.append(record)
         load = f", {mass_g:g} g hanging" if mass_g else ""
         print(f"{d.name}: q = {np.degrees(q).round(2).tolist()} deg{load}", file=sys.stderr)
+    if as_mcap:
+        writer.close()
+        print(f"wrote {len(plan)} samples to {out}")
+        return 0
     if args.calibration_views:
         board = CharucoBoard() if args.calibration_board == "charuco" else Chessboard()
         first = (DEFAULT_FIXTURE.R_world_board, DEFAULT_FIXTURE.t_world_board(board))
@@ -520,6 +527,14 @@ def _make(args: argparse.Namespace) -> int:
     return 0
 
 
+def _convert(args: argparse.Namespace) -> int:
+    from app.recording.dataset import convert_folder
+
+    n = convert_folder(args.folder, args.output)
+    print(f"wrote {n} samples to {args.output}")
+    return 0
+
+
 # --- dataset show --------------------------------------------------------------------------
 
 _COLOURS = ((60, 80, 255), (80, 220, 80), (255, 160, 40))  # BGR per rod
@@ -527,29 +542,22 @@ _COLOURS = ((60, 80, 255), (80, 220, 80), (255, 160, 40))  # BGR per rod
 
 def _show(args: argparse.Namespace) -> int:
     from model import load_config, solve
-    from model.imaging.camera import load_cameras
     from model.imaging.render import project_centrelines, scene_from_equilibrium
 
-    folder = Path(args.folder)
-    index_path = folder / "index.json"
-    if not index_path.is_file():
-        raise InvalidRequest(f"{folder}: not a dataset folder (no index.json)")
-    index = json.loads(index_path.read_text(encoding="utf-8"))
-    samples = index.get("samples", [])
+    from app.recording.dataset import open_dataset
+
+    ds = open_dataset(args.folder, calib=args.calib)
+    samples = ds.samples
     if not 0 <= args.sample < len(samples):
         raise InvalidRequest(f"--sample: {args.sample} out of range (0 to {len(samples) - 1})")
     sample = samples[args.sample]
-    cams = load_cameras(args.calib or folder / index.get("calibration", "cams.json"))
-    images = [read_gray(folder / name) for name in sample["images"]]
-    if len(images) != len(cams):
-        raise InvalidRequest(f"{len(images)} images but {len(cams)} cameras in the calibration")
-    for img, cam in zip(images, cams):
-        if img.shape != (cam.height, cam.width):
-            raise InvalidRequest(f"camera {cam.name}: image is {img.shape[1]}x{img.shape[0]}, "
-                                 f"calibration says {cam.width}x{cam.height}")
+    cams = ds.cameras
+    images = ds.images(args.sample)
     config = load_config(args.config)
+    if args.q_deg is None and sample.get("q_rad") is None:
+        raise InvalidRequest("--q-deg: the sample has no joints")
     q = np.radians(args.q_deg) if args.q_deg else np.asarray(sample["q_rad"])
-    force = np.asarray(args.force) if args.force else np.asarray(sample["force_n"])
+    force = np.asarray(args.force) if args.force else np.asarray(sample.get("force_n") or (0.0, 0.0, 0.0))
     eq = solve(config, q, force, sample.get("moment_nm")).require_converged()
     scene = scene_from_equilibrium(eq)
     panels = []
