@@ -152,7 +152,8 @@ class FrameSet:
 
     @property
     def time(self) -> float:
-        return float(self.record["time"])
+        """Unix time of the frames [s]."""
+        return float(self.record["time"]) if "time" in self.record else self.log_time * 1e-9
 
     def images(self, cameras: Iterable[str]) -> list:
         """The decoded 8-bit frames in the order of ``cameras`` (the calibration's)."""

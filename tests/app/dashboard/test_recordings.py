@@ -31,7 +31,8 @@ NAMES = ("left", "right")
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    """A recording of a move and of joints tracked for 2.5 s, then its record and the file."""
+    """A recording of a move, of joints tracked for 2.5 s, of an unloaded reference and of tared
+    forces tracked for 2 s under a hung load; then its record and the file."""
     tmp = tmp_path_factory.mktemp("rec")
     for client in client_for(make_settings(tmp)):
         r = client.post("/api/recordings", json={"duration_s": 120.0})
@@ -42,6 +43,13 @@ def recorded(tmp_path_factory):
         wait_for(lambda: not client.get("/api/state").json()["joints"]["moving"], 10)
         run = client.post("/api/estimations", json={"kind": "joints",
                                                     "options": {"track": True, "duration_s": 2.5}}).json()
+        assert wait_run(client, run["id"], 120)["status"] == "done"
+        assert client.put("/api/simulation/load", json={"force_n": [0.0, 0.0, 0.0]}).status_code == 200
+        ref = client.post("/api/estimations", json={"kind": "joints", "options": {"set_reference": True}}).json()
+        assert wait_run(client, ref["id"], 120)["status"] == "done"
+        assert client.put("/api/simulation/load", json={"force_n": [0.0, 0.0, -0.2]}).status_code == 200
+        run = client.post("/api/estimations", json={"kind": "force",
+                                                    "options": {"track": True, "duration_s": 2.0}}).json()
         assert wait_run(client, run["id"], 120)["status"] == "done"
         final = client.delete(f"/api/recordings/{rec['id']}").json()
         listed = client.get("/api/recordings").json()
@@ -58,7 +66,8 @@ def test_a_recording_made_through_the_api_holds_every_topic(recorded):
     info = R.summarize(path)
     assert info.complete and not info.cut
     assert dict(info.counts) == rec["messages"]
-    for topic in (T.SERVOS, T.FORCE, T.CAPTURES, T.TRUTH, T.ESTIMATE_JOINTS, T.EVENTS, T.TF, T.SCENE,
+    for topic in (T.SERVOS, T.FORCE, T.CAPTURES, T.TRUTH, T.ESTIMATE_JOINTS, T.ESTIMATE_FORCE, T.REFERENCE,
+                  T.EVENTS, T.TF, T.SCENE, *(T.reference_image_topic(n) for n in NAMES),
                   *(T.image_topic(n) for n in NAMES), *(T.calibration_topic(n) for n in NAMES)):
         assert info.counts[topic] > 0, topic
     assert info.schemas[T.image_topic("left")] == "foxglove.CompressedImage"
@@ -116,6 +125,27 @@ def test_offline_estimation_equals_the_live_estimates_within_a_tenth_of_a_sigma(
     assert summary["truth"]["mean_abs_deg"] == pytest.approx(np.mean(err), abs=1e-3) and np.mean(err) < 2.0
 
 
+def test_offline_tared_forces_equal_the_live_ones_within_a_tenth_of_a_sigma(recorded, tmp_path, capsys):
+    path = recorded["path"]
+    out = tmp_path / "force.mcap"
+    assert cli_main(["estimate", "force", "--recording", str(path), "-o", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    live = {round(d["captured_at"], 6): d for _, d in R.read_json(path, [T.ESTIMATE_FORCE])[T.ESTIMATE_FORCE]}
+    offline = R.read_json(out, [T.ESTIMATE_FORCE])[T.ESTIMATE_FORCE]
+    assert len(offline) == summary["captures"] > 0
+    compared = 0
+    for _, e in offline:
+        ref = live.get(round(e["captured_at"], 6))
+        if ref is None:
+            continue
+        assert e["tared"] and e["reference_run_id"] == ref["reference_run_id"]
+        diff = np.abs(np.subtract(e["force_n"], ref["force_n"])) / np.asarray(ref["force_std_n"])
+        assert np.all(diff < 0.1), (diff, e["force_n"], ref["force_n"])
+        compared += 1
+    assert compared >= 3
+    assert summary["truth"]["mean_abs_fz_n"] < 0.01  # the hung 0.2 N, tared
+
+
 def test_a_replay_serves_the_recording_and_commands_no_robot(recorded):
     path = recorded["path"]
     settings = make_settings(recorded["tmp"] / "replay")
@@ -139,10 +169,14 @@ def test_a_replay_serves_the_recording_and_commands_no_robot(recorded):
         assert end["position_s"] == pytest.approx(status["duration_s"])
         assert not np.allclose(first, last)  # the recording moved the robot to (10, 15, 5) deg
         assert client.put("/api/replay", json={"speed": 0}).status_code == 422
-        # an estimate of the replayed frames (the last set) is the live one of the same frames
+        # an estimate of replayed frames is the live one of the same frames (the reference's)
+        live = R.read_json(path, [T.ESTIMATE_JOINTS])[T.ESTIMATE_JOINTS][-1][1]
+        at = client.put("/api/replay", json={"position_s": live["captured_at"] - status["started_at"] + 1e-3}).json()
+        servo_then = [d for t, d in servos if t * 1e-9 <= at["started_at"] + at["position_s"]][-1]
+        wait_for(lambda: np.allclose(client.get("/api/state").json()["joints"]["present_rad"],
+                                     servo_then["positions_rad"], atol=1e-9), 10)
         run = client.post("/api/estimations", json={"kind": "joints"}).json()
         done = wait_run(client, run["id"], 120)
-        live = R.read_json(path, [T.ESTIMATE_JOINTS])[T.ESTIMATE_JOINTS][-1][1]
         assert done["status"] == "done" and done["result"]["captured_at"] != live["captured_at"]
         diff = np.abs(np.subtract(done["result"]["q_deg"], live["q_deg"])) / np.asarray(live["q_std_deg"])
         assert np.all(diff < 0.1), diff
