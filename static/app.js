@@ -413,7 +413,7 @@ function showRecording(r) {
   setText($("btn-record"), on ? "\u25A0 Stop rec" : "\u25CF Record");
   setProp($("rec-status"), "hidden", !r);
   if (!r) return;
-  const t = Math.round(r.elapsed_s), mb = (r.bytes / 1e6).toFixed(1);
+  const t = Math.round(r.elapsed_s), mb = (r.bytes / 1e6).toFixed(r.bytes < 1e7 ? 2 : 1);
   const dropped = Object.values(r.dropped || {}).reduce((a, v) => a + v, 0);
   setText($("rec-status"), on ? `REC ${Math.floor(t / 60)}:${String(t % 60).padStart(2, "0")} ${mb} MB` +
     (dropped ? `, ${dropped} dropped` : "") : `saved ${r.file} (${mb} MB)`);

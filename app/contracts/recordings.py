@@ -25,6 +25,9 @@ class RecordingCreate(Strict):
                                                                "full-resolution frame) or lossless PNG (about "
                                                                "170 ms and 1.6 MB: frames drop at camera rate)")
     jpeg_quality: int = Field(90, ge=50, le=100, description="JPEG quality (image_encoding jpeg)")
+    frame_rate_hz: float = Field(3.0, ge=0, le=30, description="full-resolution frames are taken at least this "
+                                                               "often while nothing else takes them (a tracking run "
+                                                               "takes them at camera rate); 0: only those")
 
 
 class RecordingPublic(Public):
@@ -43,6 +46,7 @@ class RecordingPublic(Public):
     max_bytes: int
     bytes: int
     image_encoding: ImageEncoding
+    frame_rate_hz: float = 0.0
     messages: dict[str, int] = Field(default_factory=dict)
     """Messages written per topic."""
     dropped: dict[str, int] = Field(default_factory=dict)

@@ -76,7 +76,9 @@ class RecorderService:
         self.hub = hub
         self.folder = Path(folder)
         self.truth = truth
+        self.previews = previews
         self.replay = bool(replay)
+        self._last_capture = 0.0
         self.writer = RecordingWriter(live=live)
         self._lock = threading.Lock()
         self._active: _Active | None = None
@@ -110,7 +112,7 @@ class RecorderService:
             public = RecordingPublic(id=rec_id, status="recording", file=path.name,
                                      download_url=f"/api/recordings/{rec_id}/file", started_at=now, elapsed_s=0.0,
                                      duration_s=body.duration_s, max_bytes=body.max_bytes, bytes=0,
-                                     image_encoding=body.image_encoding)
+                                     image_encoding=body.image_encoding, frame_rate_hz=body.frame_rate_hz)
             self._offset = now - time.monotonic()
             active = _Active(public, path, f, body.image_encoding, body.jpeg_quality, time.monotonic())
             try:
@@ -126,6 +128,9 @@ class RecorderService:
             self.writer.open(f, Limits(time.monotonic() + body.duration_s, body.max_bytes),
                              lambda reason: self._finished(rec_id, reason))
         self._offer_start(now)
+        if body.frame_rate_hz > 0 and self.previews.source is not None:
+            threading.Thread(target=self._take_frames, args=(rec_id, 1.0 / body.frame_rate_hz),
+                             name="trirod-recorder-frames", daemon=True).start()
         log.info("recording %s started (%s s at most, %s)", rec_id, body.duration_s, body.image_encoding)
         return self.get(rec_id)  # type: ignore[return-value]
 
@@ -275,7 +280,27 @@ class RecorderService:
         t = M.ns(msg.wall_time if msg.wall_time is not None else self._unix(msg.t))
         self.writer.offer("force", lambda: [(T.FORCE, t, msg.to_json().encode())])
 
+    def _take_frames(self, rec_id: str, period: float) -> None:
+        """While ``rec_id`` records: full frames whenever no run is under way and no one took any
+        for ``period`` (its own thread; a run's captures are never waited for by this one)."""
+        while True:
+            active = self._active
+            if active is None or active.public.id != rec_id or not self.writer.recording:
+                return
+            wait = self._last_capture + period - time.monotonic()
+            if self.hub.runs.active is not None:  # a run takes the frames it needs: those are recorded
+                wait = period
+            if wait > 0:
+                time.sleep(min(wait, 0.1))
+                continue
+            try:
+                self.previews.capture()
+            except Exception as exc:  # noqa: BLE001 - the cameras fail: the recording goes on without frames
+                log.warning("recording %s: taking frames failed (%s); it goes on without them", rec_id, exc)
+                return
+
     def _on_capture(self, capture: Capture) -> None:
+        self._last_capture = time.monotonic()
         cams = self.hub.setup.cameras
         names = [c.name for c in cams]
         if not any(self._wants(T.image_topic(n)) for n in names):

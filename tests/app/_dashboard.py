@@ -87,9 +87,9 @@ def free_port() -> int:
 
 
 class LiveServer:
-    """uvicorn serving ``create_app(settings)`` in a thread, on 127.0.0.1."""
+    """uvicorn serving ``create_app(settings, setup=setup)`` in a thread, on 127.0.0.1."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, *, setup=None) -> None:
         import threading
 
         import uvicorn
@@ -97,7 +97,7 @@ class LiveServer:
         self.settings = settings
         self.url = f"http://127.0.0.1:{settings.port}"
         config = uvicorn.Config(
-            create_app(settings), host="127.0.0.1", port=settings.port, log_level="warning",
+            create_app(settings, setup=setup), host="127.0.0.1", port=settings.port, log_level="warning",
             ws_max_size=64 * 1024 * 1024, ws_per_message_deflate=False, timeout_graceful_shutdown=2,
         )
         self.server = uvicorn.Server(config)

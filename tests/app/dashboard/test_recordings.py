@@ -61,6 +61,7 @@ def recorded(tmp_path_factory):
 def test_a_recording_made_through_the_api_holds_every_topic(recorded):
     rec, path = recorded["record"], recorded["path"]
     assert rec["status"] == "done" and rec["stop_reason"].startswith("stopped") and rec["dropped"] == {}
+    assert rec["frame_rate_hz"] == 3.0
     assert recorded["listed"]["count"] == 1 and recorded["listed"]["data"][0]["id"] == rec["id"]
     assert recorded["download"].status_code == 200 and recorded["download"].content == path.read_bytes()
     info = R.summarize(path)
@@ -144,6 +145,34 @@ def test_offline_tared_forces_equal_the_live_ones_within_a_tenth_of_a_sigma(reco
         compared += 1
     assert compared >= 3
     assert summary["truth"]["mean_abs_fz_n"] < 0.01  # the hung 0.2 N, tared
+
+
+def test_the_estimation_benchmark_scores_a_twin_recording(recorded, tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert cli_main(["bench", "estimation", "--recording", str(recorded["path"]), "-o", str(out)]) == 0
+    result = json.loads(out.read_text())
+    info = R.summarize(recorded["path"])
+    assert result["captures"] == info.counts[T.CAPTURES]
+    assert result["joints"]["estimates"] == info.counts[T.CAPTURES] and result["joints"]["with_truth"] > 0
+    assert 0 < result["force"]["estimates"] <= info.counts[T.CAPTURES] and result["force"]["mean_abs_fz_n"] < 0.01
+    assert cli_main(["bench", "solver", "--recording", str(recorded["path"])]) == 2
+    assert "only for the estimation benchmark" in capsys.readouterr().err
+
+
+def test_trirod_record_starts_a_recording_and_downloads_the_finished_file(tmp_path, capsys):
+    from .._dashboard import LiveServer
+
+    settings = make_settings(tmp_path / "data", port=free_port())
+    out = tmp_path / "run.mcap"
+    with LiveServer(settings) as server:
+        assert cli_main(["record", "--url", server.url, "-o", str(out), "--duration", "1.5"]) == 0
+        assert cli_main(["record", "--url", server.url, "-o", str(out), "--duration", "1"]) == 2  # exists
+    said = capsys.readouterr()
+    assert "wrote" in said.out and "exists" in said.err
+    info = R.summarize(out)
+    assert info.complete and info.counts[T.SERVOS] > 50 and info.counts[T.CAPTURES] >= 2
+    kept = list((tmp_path / "data" / "recordings").glob("*.mcap"))
+    assert len(kept) == 1 and kept[0].read_bytes() == out.read_bytes()
 
 
 def test_a_replay_serves_the_recording_and_commands_no_robot(recorded):

@@ -1,0 +1,74 @@
+"""The page's Record button and a replay's bar, in headless Chromium (Debian's, through Playwright)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import httpx
+import pytest
+
+from app.dashboard.replay import build_replay_setup
+
+from ..conftest_helpers import wait_for
+from .._dashboard import LiveServer, free_port, make_settings
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts" / "dashboard"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+if not os.path.exists(CHROMIUM):
+    pytest.skip(f"Chromium not installed at {CHROMIUM} (make browser installs it as root)", allow_module_level=True)
+sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+
+
+@pytest.fixture(scope="module")
+def browser():
+    profile = tempfile.mkdtemp(prefix="trirod-chromium-")
+    with sync_api.sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True, args=ARGS,
+                                                   has_touch=True, viewport={"width": 820, "height": 1180})
+        ctx.set_default_timeout(30_000)
+        yield ctx
+        ctx.close()
+    shutil.rmtree(profile, ignore_errors=True)
+
+
+def test_the_record_button_records_shows_time_and_size_then_stops_and_a_replay_plays_it(browser, tmp_path):
+    settings = make_settings(tmp_path / "live", port=free_port(), sim_force=(0.0, 0.0, 0.0))
+    with LiveServer(settings) as server:
+        page = browser.new_page()
+        page.goto(server.url + "/", wait_until="load")
+        page.locator("#btn-record").tap()
+        status = page.locator("#rec-status")
+        wait_for(lambda: "REC 0:0" in status.inner_text() and " MB" in status.inner_text(), 15, 0.1, "REC shown")
+        wait_for(lambda: status.inner_text().startswith("REC 0:02"), 15, 0.1, "the elapsed time to grow")
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "recording_portrait.png"))
+        page.locator("#btn-record").tap()
+        wait_for(lambda: status.inner_text().startswith("saved "), 15, 0.1, "the recording to be saved")
+        recs = httpx.get(server.url + "/api/recordings", timeout=10).json()
+        assert recs["count"] == 1 and recs["data"][0]["status"] == "done"
+        assert recs["data"][0]["file"] in status.inner_text() and recs["data"][0]["messages"]["/servos"] > 100
+        assert recs["data"][0]["messages"]["/captures"] >= 3  # frames at 3 Hz while no run takes them
+        page.close()
+    path = tmp_path / "live" / "recordings" / recs["data"][0]["file"]
+    replay = make_settings(tmp_path / "replay", port=free_port())
+    with LiveServer(replay, setup=build_replay_setup(path)) as server:
+        page = browser.new_page()
+        page.goto(server.url + "/", wait_until="load")
+        wait_for(lambda: page.locator("#replay-bar").is_visible(), 15, 0.1, "the replay bar")
+        assert path.name in page.locator("#replay-file").inner_text()
+        for hidden in ("#btn-stop", "#record-box", "#card-joints .joint", "#card-joints .jog"):
+            assert not page.locator(hidden).first.is_visible(), hidden
+        page.locator("#replay-play").tap()  # pause
+        wait_for(lambda: httpx.get(server.url + "/api/replay", timeout=5).json()["playing"] is False, 10, 0.1)
+        page.locator("#replay-speed").select_option("2")
+        wait_for(lambda: httpx.get(server.url + "/api/replay", timeout=5).json()["speed"] == 2.0, 10, 0.1)
+        page.screenshot(path=str(ARTIFACTS / "replay_portrait.png"))
+        page.close()
