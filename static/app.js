@@ -456,7 +456,8 @@ function showReplay(s) {
 function replayControl(body) { return api("PUT", "/api/replay", body).then(showReplay).catch((e) => setText($("replay-pos"), e.message)); }
 function startReplay(file) {
   $("replay-bar").hidden = false;
-  setText($("replay-file"), "REPLAY " + file);
+  document.querySelector("#bar .grow").hidden = true;  // the bar takes the header's free width
+  setProp($("replay-file"), "title", `a replay of ${file}: nothing commands a robot`);
   // a replay commands no robot: its motion controls go
   for (const id of ["btn-stop", "record-box", "sim-row"]) $(id).hidden = true;
   for (const el of document.querySelectorAll("#card-joints .joint, #card-joints .jog, #card-joints .target")) el.hidden = true;

@@ -9,6 +9,7 @@ from pydantic import BeforeValidator, Field, StrictStr, field_validator, model_v
 from pydantic import Strict as StrictTypes
 
 from .common import Public, Strict, Vec3
+from .common import integral as _integral
 
 MAX_SIM_FORCE_N = 2.0
 
@@ -84,11 +85,6 @@ _Coefficient = Annotated[float, StrictTypes(), Field(ge=-1e3, le=1e3, allow_inf_
 Distortion = Annotated[list[_Coefficient], Field(min_length=4, max_length=8, json_schema_extra={
     "description": "OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]): 4, 5 or 8 of them",
     "oneOf": [{"minItems": 4, "maxItems": 5}, {"minItems": 8, "maxItems": 8}]})]
-
-
-def _integral(v: Any) -> Any:
-    """JSON Schema counts 210.0 as an integer: so does this API (strings and booleans stay refused)."""
-    return int(v) if isinstance(v, float) and v.is_integer() else v
 
 
 Pixels = Annotated[int, Field(ge=16, le=20000), BeforeValidator(_integral), StrictTypes()]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
@@ -23,6 +23,11 @@ class Public(BaseModel):
     """Outputs: what the server sends (validated when built, so it matches the schema)."""
 
     model_config = ConfigDict(extra="forbid")
+
+
+def integral(v: Any) -> Any:
+    """JSON Schema counts 210.0 as an integer: so does this API (strings and booleans stay refused)."""
+    return int(v) if isinstance(v, float) and v.is_integer() else v
 
 
 def vec(a: Sequence[float] | np.ndarray | None, nd: int = 9) -> list[float] | None:

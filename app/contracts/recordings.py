@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import BeforeValidator, Field
+from pydantic import Strict as StrictTypes
 
-from .common import Public, Strict
+from .common import Public, Strict, integral
 
 ImageEncoding = Literal["jpeg", "png"]
 RecordingStatus = Literal["recording", "done", "interrupted", "removed"]
@@ -19,12 +20,14 @@ class RecordingCreate(Strict):
     """``POST /api/recordings``: one MCAP file in the data directory (docs/recording.md)."""
 
     duration_s: float = Field(60.0, gt=0, le=RECORDING_MAX_S, description="the recording ends after this [s]")
-    max_bytes: int = Field(DEFAULT_MAX_BYTES, ge=MIN_BYTES, le=1024**4,
-                           description="the recording ends before the file grows past this [bytes]")
+    max_bytes: Annotated[int, BeforeValidator(integral), StrictTypes()] = Field(
+        DEFAULT_MAX_BYTES, ge=MIN_BYTES, le=1024**4, description="the recording ends before the file grows past this "
+                                                                 "[bytes]")
     image_encoding: ImageEncoding = Field("jpeg", description="camera frames as JPEG (about 12 ms and 120 kB a "
                                                                "full-resolution frame) or lossless PNG (about "
                                                                "170 ms and 1.6 MB: frames drop at camera rate)")
-    jpeg_quality: int = Field(90, ge=50, le=100, description="JPEG quality (image_encoding jpeg)")
+    jpeg_quality: Annotated[int, BeforeValidator(integral), StrictTypes()] = Field(
+        90, ge=50, le=100, description="JPEG quality (image_encoding jpeg)")
     frame_rate_hz: float = Field(3.0, ge=0, le=30, description="full-resolution frames are taken at least this "
                                                                "often while nothing else takes them (a tracking run "
                                                                "takes them at camera rate); 0: only those")

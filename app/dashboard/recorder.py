@@ -251,6 +251,14 @@ class RecorderService:
 
     def _offer_start(self, now: float) -> None:
         snap = self.hub.snapshot()
+        seen = self._seen  # changes are told from now on, against the state at the start
+        seen.motion, seen.runs, seen.setup_version = snap.motion, snap.runs, snap.setup.version
+        force = snap.runs.force
+        if force is not None and force.record.force_n is not None:
+            seen.force = np.asarray(force.record.force_n, dtype=float)
+            seen.force_label = f"F = {force.record.force_norm_n:.3f} N"
+        latest = force if snap.runs.latest == "force" else snap.runs.joints
+        seen.estimate_rods = None if latest is None else latest.rod_points
         self._offer_calibration(snap.setup, now)
         self._offer_event("recording", "recording started", now)
         if snap.runs.reference is not None:

@@ -84,11 +84,13 @@ class RecordingWriter:
     @property
     def active(self) -> bool:
         """Something takes messages now (a file is open or a live sink exists)."""
-        return self._file is not None or self.live is not None
+        return not self._shutdown and (self._file is not None or self.live is not None)
 
     def offer(self, kind: str, build: Build, *, frame: bool = False) -> bool:
         """Queue ``build`` (run in the writer thread); False when dropped (queue full)."""
         with self._cond:
+            if self._shutdown:
+                return False
             self.offered[kind] += 1
             q = self._frames if frame else self._items
             if len(q) >= self._limits[1 if frame else 0]:

@@ -63,7 +63,9 @@ def test_the_record_button_records_shows_time_and_size_then_stops_and_a_replay_p
         page = browser.new_page()
         page.goto(server.url + "/", wait_until="load")
         wait_for(lambda: page.locator("#replay-bar").is_visible(), 15, 0.1, "the replay bar")
-        assert path.name in page.locator("#replay-file").inner_text()
+        assert path.name in page.locator("#replay-file").get_attribute("title")
+        box = page.locator("#replay-speed").bounding_box()
+        assert box is not None and box["x"] + box["width"] <= 820  # the whole bar fits a portrait tablet
         for hidden in ("#btn-stop", "#record-box", "#card-joints .joint", "#card-joints .jog"):
             assert not page.locator(hidden).first.is_visible(), hidden
         page.locator("#replay-play").tap()  # pause

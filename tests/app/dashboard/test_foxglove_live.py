@@ -30,13 +30,14 @@ def _port() -> int:
 async def _first_servo_message(port: int) -> tuple[set[str], dict, dict]:
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:
         channels: dict[str, dict] = {}
-        info = None
+        server_info = None
         while not {T.SERVOS, T.SCENE, T.TF, T.EVENTS, T.image_topic("left")} <= set(channels):
             msg = json.loads(await asyncio.wait_for(ws.recv(), 20))
             if msg["op"] == "serverInfo":
-                info = msg
+                server_info = msg
             elif msg["op"] == "advertise":
                 channels.update({c["topic"]: c for c in msg["channels"]})
+        assert server_info is not None and server_info["name"] == "trirod"
         servo = channels[T.SERVOS]
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": servo["id"]}]}))
         while True:
