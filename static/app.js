@@ -405,36 +405,38 @@ function startCameras(list) {
 }
 
 // ---------------------------------------------------------------- recording (an MCAP file per recording)
+const RECORD_S = 1800;  // the page's recordings end after 30 min unless stopped (the API takes any length)
 let recordingId = null, recPoll = null;
 function showRecording(r) {
-  const on = r && r.status === "recording";
+  const on = !!r && r.status === "recording";
   recordingId = on ? r.id : null;
-  setProp($("btn-record"), "className", on ? "secondary on" : "secondary");
-  setText($("btn-record"), on ? "\u25A0 Stop rec" : "\u25CF Record");
-  setProp($("rec-status"), "hidden", !r);
-  if (!r) return;
+  const b = $("btn-record");
+  setProp(b, "className", on ? "secondary on" : "secondary");
+  if (!on) {
+    setText(b, "\u25CF Rec");
+    if (r) setText($("run-msg"), `recording saved: ${r.file}, ${(r.bytes / 1e6).toFixed(1)} MB (${r.stop_reason})`);
+    return;
+  }
   const t = Math.round(r.elapsed_s), mb = (r.bytes / 1e6).toFixed(r.bytes < 1e7 ? 2 : 1);
   const dropped = Object.values(r.dropped || {}).reduce((a, v) => a + v, 0);
-  setText($("rec-status"), on ? `REC ${Math.floor(t / 60)}:${String(t % 60).padStart(2, "0")} ${mb} MB` +
-    (dropped ? `, ${dropped} dropped` : "") : `saved ${r.file} (${mb} MB)`);
-  setProp($("rec-status"), "className", on ? "pill bad" : "pill");
-  setProp($("rec-status"), "title", on ? "recording into the data directory" : `${r.stop_reason}; ${r.download_url}`);
+  setText(b, `\u25A0 ${Math.floor(t / 60)}:${String(t % 60).padStart(2, "0")} \u00B7 ${mb} MB`);
+  setProp(b, "title", `recording ${r.file} (press to stop)` + (dropped ? `; ${dropped} items dropped` : ""));
 }
 async function pollRecording() {
   if (!recordingId) return;
   try {
     const r = await api("GET", "/api/recordings/" + recordingId);
     showRecording(r);
-    if (r.status === "recording") { recPoll = setTimeout(pollRecording, 1000); }
-  } catch (e) { setText($("rec-status"), "recording: " + e.message); }
+    if (r.status === "recording") recPoll = setTimeout(pollRecording, 1000);
+  } catch (e) { setText($("run-msg"), "recording: " + e.message); }
 }
 $("btn-record").addEventListener("click", async () => {
   clearTimeout(recPoll);
   try {
     if (recordingId) { showRecording(await api("DELETE", "/api/recordings/" + recordingId)); return; }
-    showRecording(await api("POST", "/api/recordings", { duration_s: parseFloat($("rec-duration").value) }));
+    showRecording(await api("POST", "/api/recordings", { duration_s: RECORD_S }));
     recPoll = setTimeout(pollRecording, 1000);
-  } catch (e) { setProp($("rec-status"), "hidden", false); setText($("rec-status"), "cannot record: " + e.message); }
+  } catch (e) { setText($("run-msg"), "cannot record: " + e.message); }
 });
 async function loadRecordings() {  // a recording started elsewhere (another page, trirod record) shows here too
   try {
@@ -459,7 +461,7 @@ function startReplay(file) {
   document.querySelector("#bar .grow").hidden = true;  // the bar takes the header's free width
   setProp($("replay-file"), "title", `a replay of ${file}: nothing commands a robot`);
   // a replay commands no robot: its motion controls go
-  for (const id of ["btn-stop", "record-box", "sim-row"]) $(id).hidden = true;
+  for (const id of ["btn-stop", "btn-record", "sim-row"]) $(id).hidden = true;
   for (const el of document.querySelectorAll("#card-joints .joint, #card-joints .jog, #card-joints .target")) el.hidden = true;
   setText($("joint-msg"), "a replay: the joints are those of the recording");
   $("replay-play").addEventListener("click", async () => {

@@ -86,6 +86,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def free_port_in(ports: range) -> int:
+    """A free loopback port of ``ports`` (a suite's own range), else any free one."""
+    import socket
+
+    for p in ports:
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", p))
+            except OSError:
+                continue
+            return p
+    return free_port()
+
+
+RECORDING_PORTS = range(8281, 8290)
+"""Loopback ports the recording tests' servers use."""
+
+
 class LiveServer:
     """uvicorn serving ``create_app(settings, setup=setup)`` in a thread, on 127.0.0.1."""
 

@@ -13,7 +13,7 @@ import pytest
 from app.dashboard.replay import build_replay_setup
 
 from ..conftest_helpers import wait_for
-from .._dashboard import LiveServer, free_port, make_settings
+from .._dashboard import RECORDING_PORTS, LiveServer, free_port_in, make_settings
 
 pytestmark = pytest.mark.browser
 
@@ -40,25 +40,29 @@ def browser():
 
 
 def test_the_record_button_records_shows_time_and_size_then_stops_and_a_replay_plays_it(browser, tmp_path):
-    settings = make_settings(tmp_path / "live", port=free_port(), sim_force=(0.0, 0.0, 0.0))
+    settings = make_settings(tmp_path / "live", port=free_port_in(RECORDING_PORTS), sim_force=(0.0, 0.0, 0.0))
     with LiveServer(settings) as server:
         page = browser.new_page()
         page.goto(server.url + "/", wait_until="load")
-        page.locator("#btn-record").tap()
-        status = page.locator("#rec-status")
-        wait_for(lambda: "REC 0:0" in status.inner_text() and " MB" in status.inner_text(), 15, 0.1, "REC shown")
-        wait_for(lambda: status.inner_text().startswith("REC 0:02"), 15, 0.1, "the elapsed time to grow")
+        button = page.locator("#btn-record")
+        button.tap()
+        wait_for(lambda: "0:0" in button.inner_text() and " MB" in button.inner_text(), 15, 0.1, "time and size")
+        wait_for(lambda: "0:02" in button.inner_text(), 15, 0.1, "the elapsed time to grow")
+        box = button.bounding_box()
+        assert box is not None and box["x"] + box["width"] <= 820 - 96  # beside STOP, on a portrait tablet
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "recording_portrait.png"))
-        page.locator("#btn-record").tap()
-        wait_for(lambda: status.inner_text().startswith("saved "), 15, 0.1, "the recording to be saved")
+        button.tap()
+        wait_for(lambda: page.locator("#run-msg").inner_text().startswith("recording saved"), 15, 0.1, "saved")
+        assert "Rec" in button.inner_text()
         recs = httpx.get(server.url + "/api/recordings", timeout=10).json()
         assert recs["count"] == 1 and recs["data"][0]["status"] == "done"
-        assert recs["data"][0]["file"] in status.inner_text() and recs["data"][0]["messages"]["/servos"] > 100
+        assert recs["data"][0]["file"] in page.locator("#run-msg").inner_text()
+        assert recs["data"][0]["messages"]["/servos"] > 100
         assert recs["data"][0]["messages"]["/captures"] >= 3  # frames at 3 Hz while no run takes them
         page.close()
     path = tmp_path / "live" / "recordings" / recs["data"][0]["file"]
-    replay = make_settings(tmp_path / "replay", port=free_port())
+    replay = make_settings(tmp_path / "replay", port=free_port_in(RECORDING_PORTS))
     with LiveServer(replay, setup=build_replay_setup(path)) as server:
         page = browser.new_page()
         page.goto(server.url + "/", wait_until="load")
@@ -66,7 +70,7 @@ def test_the_record_button_records_shows_time_and_size_then_stops_and_a_replay_p
         assert path.name in page.locator("#replay-file").get_attribute("title")
         box = page.locator("#replay-speed").bounding_box()
         assert box is not None and box["x"] + box["width"] <= 820  # the whole bar fits a portrait tablet
-        for hidden in ("#btn-stop", "#record-box", "#card-joints .joint", "#card-joints .jog"):
+        for hidden in ("#btn-stop", "#btn-record", "#card-joints .joint", "#card-joints .jog"):
             assert not page.locator(hidden).first.is_visible(), hidden
         page.locator("#replay-play").tap()  # pause
         wait_for(lambda: httpx.get(server.url + "/api/replay", timeout=5).json()["playing"] is False, 10, 0.1)

@@ -22,7 +22,7 @@ from app.dashboard.replay import REPLAY_REFUSAL, build_replay_setup
 from app.recording import reader as R
 from app.recording import topics as T
 
-from .._dashboard import DashboardClient, client_for, free_port, make_settings, wait_run
+from .._dashboard import RECORDING_PORTS, DashboardClient, client_for, free_port_in, make_settings, wait_run
 from ..conftest_helpers import wait_for
 
 NAMES = ("left", "right")
@@ -161,7 +161,7 @@ def test_the_estimation_benchmark_scores_a_twin_recording(recorded, tmp_path, ca
 def test_trirod_record_starts_a_recording_and_downloads_the_finished_file(tmp_path, capsys):
     from .._dashboard import LiveServer
 
-    settings = make_settings(tmp_path / "data", port=free_port())
+    settings = make_settings(tmp_path / "data", port=free_port_in(RECORDING_PORTS))
     out = tmp_path / "run.mcap"
     with LiveServer(settings) as server:
         assert cli_main(["record", "--url", server.url, "-o", str(out), "--duration", "1.5"]) == 0
@@ -230,7 +230,7 @@ def test_a_server_killed_mid_recording_leaves_a_file_that_reads_to_its_last_chun
     """A real ``trirod serve`` subprocess, SIGKILLed while it records."""
     import httpx
 
-    port = free_port()
+    port = free_port_in(RECORDING_PORTS)
     env = {**os.environ, "TRIROD_DATA_DIR": str(tmp_path)}
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -262,3 +262,16 @@ def test_a_server_killed_mid_recording_leaves_a_file_that_reads_to_its_last_chun
     for client in client_for(make_settings(tmp_path)):
         listed = client.get(f"/api/recordings/{rec['id']}").json()
         assert listed["status"] == "interrupted" and listed["bytes"] == path.stat().st_size
+
+
+def test_replay_and_offline_estimation_errors_are_one_line(recorded, tmp_path, capsys):
+    missing = str(tmp_path / "missing.mcap")
+    for argv in (["replay", missing], ["estimate", "joints", "--recording", missing, "-o", str(tmp_path / "o.csv")],
+                 ["estimate", "joints", "--recording", str(recorded["path"])],
+                 ["estimate", "joints", "--recording", str(recorded["path"]), "-o", str(tmp_path / "o.txt")],
+                 ["estimate", "force", "--recording", str(recorded["path"]), "--q-deg", "1", "2", "3", "-o",
+                  str(tmp_path / "f.csv")],
+                 ["estimate", "joints", "--images", "a.png", "b.png"]):
+        assert cli_main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err, (argv, err)
