@@ -4,7 +4,9 @@ Starts ``trirod serve`` (the simulated robot, two full-resolution twin cameras) 
 on a loopback port, then, in the same run:
 
 1. a baseline: joint tracking at camera rate for ``T`` s without recording (the rate is the
-   run's estimates over its duration);
+   run's estimates over its duration, and the server's CPU seconds per estimate, its processes
+   together: on a machine shared with other work the rate follows the others' load, the CPU
+   an estimate costs much less so);
 2. the same tracking with a recording of it (``POST /api/recordings``, JPEG): the tracking
    rate again (target >= 90 % of the baseline), then the file read with the mcap reader:
    every topic present, frame sets against the captures the run made and servo readings
@@ -83,6 +85,21 @@ class _Server:
             raise RuntimeError(f"{method} {path}: HTTP {r.status_code} {r.text}")
         return r.json()
 
+    def cpu_s(self) -> float:
+        """CPU seconds used so far by the server and its child processes (its session)."""
+        total = 0
+        tick = os.sysconf("SC_CLK_TCK")
+        for pid in os.listdir("/proc"):
+            if not pid.isdigit():
+                continue
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == self.proc.pid:  # session id (the server leads its own session)
+                total += int(fields[11]) + int(fields[12])  # utime, stime
+        return total / tick
+
     def kill(self) -> None:
         os.killpg(self.proc.pid, signal.SIGKILL)
         self.proc.wait(10)
@@ -99,6 +116,7 @@ class _Server:
 
 def _track(server: _Server, seconds: float) -> dict[str, Any]:
     """A tracking run of ``seconds``: its estimates per second over its own duration."""
+    cpu0 = server.cpu_s()
     run = server.call("POST", "/api/estimations", {"kind": "joints", "options": {"track": True,
                                                                                  "duration_s": seconds}})
     deadline = time.monotonic() + seconds + 120
@@ -112,8 +130,11 @@ def _track(server: _Server, seconds: float) -> dict[str, Any]:
     if r["status"] != "done":
         raise RuntimeError(f"tracking run {r['id']} {r['status']}: {r['message']}")
     total = r["timings"]["total_s"]
+    cpu = server.cpu_s() - cpu0
     return {"run_id": r["id"], "estimates": r["iterations"], "duration_s": total,
-            "rate_hz": r["iterations"] / total, "fit_s_per_estimate": r["timings"]["fit_s"] / r["iterations"]}
+            "rate_hz": r["iterations"] / total, "fit_s_per_estimate": r["timings"]["fit_s"] / r["iterations"],
+            "server_cpu_s": cpu, "server_cpu_s_per_estimate": cpu / r["iterations"],
+            "load_average_1min_at_end": os.getloadavg()[0]}
 
 
 def _read_file(path: Path, live_iterations: int) -> dict[str, Any]:
@@ -225,8 +246,14 @@ def run(args) -> dict[str, Any]:
             server.close()
         path = data / "recordings" / final["file"]
         baseline = 0.5 * (base1["rate_hz"] + base2["rate_hz"])
+        cpu_base = 0.5 * (base1["server_cpu_s_per_estimate"] + base2["server_cpu_s_per_estimate"])
         out["tracking"] = {"baseline_1": base1, "recorded": recorded, "baseline_2": base2,
-                           "baseline_rate_hz": baseline, "recorded_over_baseline": recorded["rate_hz"] / baseline}
+                           "baseline_rate_hz": baseline, "recorded_over_baseline": recorded["rate_hz"] / baseline,
+                           # the work a recording adds to each estimate, much less sensitive to the other
+                           # processes on a shared machine than the rate (the server's CPU per estimate)
+                           "server_cpu_s_per_estimate_baseline": cpu_base,
+                           "server_cpu_s_per_estimate_recorded": recorded["server_cpu_s_per_estimate"],
+                           "cpu_bound_rate_ratio": cpu_base / recorded["server_cpu_s_per_estimate"]}
         out["recording"] = {"record": final, **_read_file(path, recorded["estimates"])}
         log("offline re-estimation of the file ...")
         out["offline"] = _offline(path)
@@ -237,6 +264,7 @@ def run(args) -> dict[str, Any]:
                       "servo_readings_over_readings_made": [0.98, 1.02], "offline_rate_over_camera_rate": 1.0,
                       "max_diff_sigma": 0.1}
     log(json.dumps({"recorded_over_baseline": out["tracking"]["recorded_over_baseline"],
+                    "cpu_bound_rate_ratio": out["tracking"]["cpu_bound_rate_ratio"],
                     "frames_over_captures": out["recording"]["frames_over_captures"],
                     "servo_readings_over_readings_made": out["recording"]["servo_readings_over_readings_made"],
                     "offline_rate_hz": out["offline"]["rate_hz"],
