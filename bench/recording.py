@@ -254,7 +254,9 @@ def run(args) -> dict[str, Any]:
                            "server_cpu_s_per_estimate_baseline": cpu_base,
                            "server_cpu_s_per_estimate_recorded": recorded["server_cpu_s_per_estimate"],
                            "cpu_bound_rate_ratio": cpu_base / recorded["server_cpu_s_per_estimate"]}
-        out["recording"] = {"record": final, **_read_file(path, recorded["estimates"])}
+        out["recording"] = {"record": final, **_read_file(path, recorded["estimates"]),
+                            "writer_cpu_s_per_s": final["writer_cpu_s"] / final["elapsed_s"],
+                            "writer_cpu_s_per_estimate": final["writer_cpu_s"] / max(recorded["estimates"], 1)}
         log("offline re-estimation of the file ...")
         out["offline"] = _offline(path)
         log("a recording cut by kill -9 ...")

@@ -54,6 +54,8 @@ class RecordingPublic(Public):
     """Messages written per topic."""
     dropped: dict[str, int] = Field(default_factory=dict)
     """Items dropped per kind because the writer fell behind (never the control loop's wait)."""
+    writer_cpu_s: float = 0.0
+    """CPU seconds the writer thread spent on this recording (encoding images, messages, writing)."""
     stop_reason: str = ""
 
 

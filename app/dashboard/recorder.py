@@ -189,7 +189,8 @@ class RecorderService:
     def _live_public(self, active: _Active) -> RecordingPublic:
         return active.public.model_copy(update={
             "elapsed_s": time.monotonic() - active.t0_mono, "bytes": active.file.size,
-            "messages": active.file.message_counts(), "dropped": dict(self.writer.dropped)})
+            "messages": active.file.message_counts(), "dropped": dict(self.writer.dropped),
+            "writer_cpu_s": round(self.writer.cpu_s, 3)})
 
     def _finished(self, rec_id: str, reason: str) -> None:
         """The writer closed the file (its limit, a stop, the shutdown, a write error)."""

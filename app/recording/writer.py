@@ -11,6 +11,7 @@ and to the live sink, and ends the file at its time or size limit.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import Counter, deque
@@ -31,6 +32,10 @@ QUEUE_LIMIT = 4096
 servo readings at 100 Hz)."""
 FRAME_QUEUE_LIMIT = 6
 """Frame sets waiting at most (each holds the full-resolution images until encoded)."""
+WRITER_NICENESS = 5
+"""The writer thread's scheduling niceness (Linux: per thread): when the cores are short, the
+control loop and the estimator come first, and what the writer cannot keep up with is dropped
+and counted rather than slowing them."""
 
 
 class LiveSink(Protocol):
@@ -72,6 +77,8 @@ class RecordingWriter:
         self.offered: Counter = Counter()
         self.dropped: Counter = Counter()
         self.errors = 0
+        self.cpu_s = 0.0
+        """CPU seconds the thread spent building and writing messages (of the open file)."""
         self._thread = threading.Thread(target=self._loop, name="trirod-recorder", daemon=True)
         self._thread.start()
 
@@ -108,6 +115,7 @@ class RecordingWriter:
             self.offered.clear()
             self.dropped.clear()
             self.errors = 0
+            self.cpu_s = 0.0
             self._file, self._file_limits, self._on_finish, self._stop_reason = file, limits, on_finish, None
             self._cond.notify()
 
@@ -139,6 +147,10 @@ class RecordingWriter:
         return None
 
     def _loop(self) -> None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
+        except (AttributeError, OSError):  # not Linux, or not allowed: the default priority
+            pass
         while True:
             with self._cond:
                 item = self._next()
@@ -173,6 +185,13 @@ class RecordingWriter:
             self._end("the duration was reached")
 
     def _write(self, item: tuple[str, Build]) -> None:
+        t0 = time.thread_time()
+        try:
+            self._build_and_write(item)
+        finally:
+            self.cpu_s += time.thread_time() - t0
+
+    def _build_and_write(self, item: tuple[str, Build]) -> None:
         kind, build = item
         try:
             messages = build()
