@@ -12,7 +12,9 @@ on a loopback port, then, in the same run:
    every topic present, frame sets against the captures the run made and servo readings
    against the readings the control loop made (the force stream's counter, one a reading),
    both within 2 %, what the writer dropped;
-3. a second baseline (the machine is shared: the mean of the two is the reference);
+3. a second baseline (the machine is shared: the mean of the two is the reference), then
+   short segments without and with a recording alternated (4 x 15 s each), whose ratios the
+   others' changing load disturbs less;
 4. offline: every capture of the file estimated again (the server stopped, 2 cores): its rate
    against the recorded camera rate, and each estimate against the live one of the same
    frames, in units of the live estimate's sigma (target < 0.1);
@@ -39,6 +41,10 @@ import numpy as np
 from .common import machine_info
 
 HOST = "127.0.0.1"
+INTERLEAVED = 4
+SEGMENT_S = 15.0
+"""Short segments without and with a recording, alternated: the others' load on a shared machine
+changes over minutes, so neighbours see about the same."""
 PORTS = range(8281, 8290)
 
 
@@ -242,6 +248,15 @@ def run(args) -> dict[str, Any]:
             log(f"  {recorded['rate_hz']:.2f} estimates/s; a second baseline ...")
             base2 = _track(server, seconds)
             log(f"  {base2['rate_hz']:.2f} estimates/s")
+            log(f"interleaved: {INTERLEAVED} x ({SEGMENT_S:g} s without, {SEGMENT_S:g} s with a recording) ...")
+            pairs = []
+            for _ in range(INTERLEAVED if not quick else 1):
+                without = _track(server, SEGMENT_S)
+                seg = server.call("POST", "/api/recordings", {"duration_s": SEGMENT_S + 30.0})
+                with_rec = _track(server, SEGMENT_S)
+                server.call("DELETE", f"/api/recordings/{seg['id']}")
+                pairs.append((without["rate_hz"], with_rec["rate_hz"]))
+                log(f"  {without['rate_hz']:.2f} / {with_rec['rate_hz']:.2f} estimates/s")
         finally:
             server.close()
         path = data / "recordings" / final["file"]
@@ -254,6 +269,10 @@ def run(args) -> dict[str, Any]:
                            "server_cpu_s_per_estimate_baseline": cpu_base,
                            "server_cpu_s_per_estimate_recorded": recorded["server_cpu_s_per_estimate"],
                            "cpu_bound_rate_ratio": cpu_base / recorded["server_cpu_s_per_estimate"]}
+        ratios = [b / a for a, b in pairs]
+        out["interleaved"] = {"segment_s": SEGMENT_S, "pairs_hz": pairs, "ratios": ratios,
+                              "median_ratio": float(np.median(ratios)),
+                              "ratio_of_sums": sum(b for _, b in pairs) / sum(a for a, _ in pairs)}
         out["recording"] = {"record": final, **_read_file(path, recorded["estimates"]),
                             "writer_cpu_s_per_s": final["writer_cpu_s"] / final["elapsed_s"],
                             "writer_cpu_s_per_estimate": final["writer_cpu_s"] / max(recorded["estimates"], 1)}
@@ -262,10 +281,11 @@ def run(args) -> dict[str, Any]:
         log("a recording cut by kill -9 ...")
         out["killed"] = _killed(data)
     out["load_average_at_end"] = list(os.getloadavg())
-    out["targets"] = {"recorded_over_baseline": 0.9, "frames_over_captures": [0.98, 1.02],
+    out["targets"] = {"recorded_over_baseline": 0.9, "interleaved_median_ratio": 0.9, "frames_over_captures": [0.98, 1.02],
                       "servo_readings_over_readings_made": [0.98, 1.02], "offline_rate_over_camera_rate": 1.0,
                       "max_diff_sigma": 0.1}
     log(json.dumps({"recorded_over_baseline": out["tracking"]["recorded_over_baseline"],
+                    "interleaved_median_ratio": out["interleaved"]["median_ratio"],
                     "cpu_bound_rate_ratio": out["tracking"]["cpu_bound_rate_ratio"],
                     "frames_over_captures": out["recording"]["frames_over_captures"],
                     "servo_readings_over_readings_made": out["recording"]["servo_readings_over_readings_made"],

@@ -11,7 +11,6 @@ and to the live sink, and ends the file at its time or size limit.
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from collections import Counter, deque
@@ -32,10 +31,6 @@ QUEUE_LIMIT = 4096
 servo readings at 100 Hz)."""
 FRAME_QUEUE_LIMIT = 6
 """Frame sets waiting at most (each holds the full-resolution images until encoded)."""
-WRITER_NICENESS = 5
-"""The writer thread's scheduling niceness (Linux: per thread): when the cores are short, the
-control loop and the estimator come first, and what the writer cannot keep up with is dropped
-and counted rather than slowing them."""
 
 
 class LiveSink(Protocol):
@@ -147,10 +142,8 @@ class RecordingWriter:
         return None
 
     def _loop(self) -> None:
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
-        except (AttributeError, OSError):  # not Linux, or not allowed: the default priority
-            pass
+        # no lower scheduling priority for this thread: it holds the GIL between its encodings,
+        # and a thread the kernel puts off while holding it would stall the control loop
         while True:
             with self._cond:
                 item = self._next()
