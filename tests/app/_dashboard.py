@@ -86,10 +86,28 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-class LiveServer:
-    """uvicorn serving ``create_app(settings)`` in a thread, on 127.0.0.1."""
+def free_port_in(ports: range) -> int:
+    """A free loopback port of ``ports`` (a suite's own range), else any free one."""
+    import socket
 
-    def __init__(self, settings: Settings) -> None:
+    for p in ports:
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", p))
+            except OSError:
+                continue
+            return p
+    return free_port()
+
+
+RECORDING_PORTS = range(8281, 8290)
+"""Loopback ports the recording tests' servers use."""
+
+
+class LiveServer:
+    """uvicorn serving ``create_app(settings, setup=setup)`` in a thread, on 127.0.0.1."""
+
+    def __init__(self, settings: Settings, *, setup=None) -> None:
         import threading
 
         import uvicorn
@@ -97,7 +115,7 @@ class LiveServer:
         self.settings = settings
         self.url = f"http://127.0.0.1:{settings.port}"
         config = uvicorn.Config(
-            create_app(settings), host="127.0.0.1", port=settings.port, log_level="warning",
+            create_app(settings, setup=setup), host="127.0.0.1", port=settings.port, log_level="warning",
             ws_max_size=64 * 1024 * 1024, ws_per_message_deflate=False, timeout_graceful_shutdown=2,
         )
         self.server = uvicorn.Server(config)
