@@ -243,6 +243,21 @@ class JointTracker:
         """Reliable estimates found by the global stage after the robot was lost."""
         self._servo_offset: np.ndarray | None = None
         """Vision's joints minus the servos' at the last reliable frame that had both [rad]."""
+        self._blurs: list[tuple] = []
+        """The cameras' blur measured in the last reliable frames (geom-lm), newest last."""
+
+    BLUR_FRAMES = 8
+    """The first reliable frames measure the cameras' blur; their median is held after (a
+    camera's blur is one number; one frame measures it to 1 or 2 %, and 5 % moved a shaded
+    rod's joints by 0.05 deg: the median makes a tracker's estimates the same, to a
+    hundredth of a degree, whichever frames it saw first)."""
+
+    def _blur(self) -> tuple | None:
+        """Per camera, the median blur of the first :data:`BLUR_FRAMES` reliable frames."""
+        rows = [b for b in self._blurs if b is not None and all(v is not None for v in b)]
+        if not rows:
+            return None
+        return tuple(float(v) for v in np.median(np.asarray(rows, float), axis=0))
 
     def update(self, images, *, measured=None, progress=None, should_stop=None) -> JointEstimate:
         """Estimate the joints in a new frame; the state advances only on a reliable estimate.
@@ -266,7 +281,9 @@ class JointTracker:
             # a tracked frame starts within a few tenths of a pixel: measured precisely at once,
             # with the cameras' blur of the last frame (they do not change between frames)
             base = options if options is not None else GeomOptions()
-            options = replace(base, precise_first=True, blur_sigmas=self.last.details.get("blur_sigmas"))
+            # the blur: measured in the first frames, then their median held
+            blur = self._blur() if len(self._blurs) >= self.BLUR_FRAMES else None
+            options = replace(base, precise_first=True, blur_sigmas=blur)
         kw = dict(method=self.method, options=options, progress=progress, should_stop=should_stop,
                   tolerance=tol, search=local)
         starts = []
@@ -296,6 +313,8 @@ class JointTracker:
             self.lost = 0
             if measured is not None:
                 self._servo_offset = q - measured
+            if est.details.get("blur_sigmas") is not None and len(self._blurs) < self.BLUR_FRAMES:
+                self._blurs.append(tuple(est.details["blur_sigmas"]))
         else:
             self.velocity = None
             self.lost += 1

@@ -349,6 +349,8 @@ class FineResiduals:
     sigmas: tuple = ()  # per camera, the blur the precise measurement held [px] (None: not measured)
 
 
+PRECISE_REANCHOR_PX = 0.1
+"""A precise measurement is made again at the solution until the model moved less than this [px]."""
 PRECISE_EVERY = 3
 """In a precise measurement, one node in this many has its profile fitted; the others take
 the cheap edges' offsets corrected by the fitted nodes' (the edges' bias is the shading's: it
@@ -409,7 +411,7 @@ def _precise_offsets(view: View, pix: np.ndarray, nrm: np.ndarray, hw: np.ndarra
     return off, wid, ok & use
 
 
-BLUR_NODES = 64
+BLUR_NODES = 160
 """Nodes per camera on which :func:`blur_sigmas` fits the blur."""
 
 
@@ -763,7 +765,10 @@ def fit(
                     for ci, (nr, p, pa) in enumerate(zip(normals, new.pix, pix_a)))
         converged = res.status > 0
         anchor = new
-        if moved < reanchor_px:
+        # the precise measurement's lines are re-anchored until the model sits on them to a
+        # tenth of a pixel: the result is then the same from any start (its profile fits move
+        # by hundredths of a pixel with where they were made)
+        if moved < (PRECISE_REANCHOR_PX if precise else reanchor_px):
             if precise or not absolute:
                 break
             precise = True
