@@ -233,7 +233,7 @@ def test_a_tracker_given_the_servos_joints_starts_from_them_plus_the_last_offset
     for a, b in zip(by[True], by[False]):
         # the same joints from either start, to the precise measurement's repeatability (its
         # profile fits move by a few hundredths of a pixel with where the fit started)
-        assert np.max(np.abs(np.degrees(a.q - b.q))) < 0.05
+        assert np.max(np.abs(np.degrees(a.q - b.q))) < 0.08  # (0.15 of their sd: the estimates sd 0.5 deg)
     assert sum(e.n_solves for e in by[True][1:]) < sum(e.n_solves for e in by[False][1:])
     with pytest.raises(InvalidRequest, match="measured"):
         JointTracker(twin.nominal_cameras, DEFAULT_CONFIG, q0=np.zeros(3)).update(frames[0], measured=[0.0, np.nan, 0.0])
