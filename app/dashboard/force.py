@@ -7,6 +7,10 @@ thread (queued, fused by the control thread before the next reading). Each readi
 one :class:`model.fusion.messages.ForceMessage`: it goes at once to every WebSocket
 subscriber (``/api/force/ws``, a haptic master) and, a few times a second, onto the hub for
 the state, the page and the scene.
+
+A subscriber is paced by readings, not by the clock: at the control rate it gets every
+reading, at a lower ``rate_hz`` every n-th (n = control rate / rate, rounded). A loaded
+machine that reads late (periods of 11 to 15 ms) still sends each reading it made.
 """
 
 from __future__ import annotations
@@ -38,15 +42,19 @@ SUBSCRIBER_QUEUE = 64
 class _Subscriber:
     loop: asyncio.AbstractEventLoop
     queue: asyncio.Queue
-    period: float
-    last: float = field(default=-1e9)
+    every: int
+    """Readings per message (1: every reading)."""
+    count: int = field(default=0)
+    """Readings since the last message sent (the first reading is always sent)."""
 
 
 class ForceStream:
     """Readings and vision estimates in, force messages out (to subscribers and the hub)."""
 
-    def __init__(self, hub: Hub, config: RobotConfig, calibration: ServoCalibration | None = None) -> None:
+    def __init__(self, hub: Hub, config: RobotConfig, calibration: ServoCalibration | None = None, *,
+                 control_rate_hz: float = 100.0) -> None:
         self.hub = hub
+        self.control_rate_hz = float(control_rate_hz)
         self._calibration = calibration
         self._publisher = ForcePublisher(config, calibration)
         self._config = config
@@ -82,10 +90,14 @@ class ForceStream:
         self._failing = ""
         now = time.monotonic()
         with self._lock:
-            due = [sub for sub in self._subscribers if now - sub.last >= sub.period]
+            due = []
+            for sub in self._subscribers:
+                sub.count -= 1
+                if sub.count <= 0:
+                    sub.count = sub.every
+                    due.append(sub)
         text = msg.to_json() if due else ""  # encoded once, and only for a subscriber due a message
         for sub in due:
-            sub.last = now
             sub.loop.call_soon_threadsafe(_offer, sub.queue, text)
         if now - self._last_hub >= HUB_PERIOD_S:
             self._last_hub = now
@@ -99,9 +111,11 @@ class ForceStream:
         self._vision.put((estimate, float(capture_monotonic)))
 
     def subscribe(self, loop: asyncio.AbstractEventLoop, rate_hz: float) -> tuple[asyncio.Queue, object]:
-        """A queue of message texts at ``rate_hz`` at most, fed in ``loop``; pass the token to
-        :meth:`unsubscribe` when done."""
-        sub = _Subscriber(loop, asyncio.Queue(maxsize=SUBSCRIBER_QUEUE), 1.0 / float(rate_hz) - 1e-4)
+        """A queue of message texts, fed in ``loop``: every reading at ``rate_hz`` at or above the
+        control rate, else every n-th (n = control rate / ``rate_hz``, rounded); pass the token
+        to :meth:`unsubscribe` when done."""
+        every = max(1, round(self.control_rate_hz / float(rate_hz)))
+        sub = _Subscriber(loop, asyncio.Queue(maxsize=SUBSCRIBER_QUEUE), every)
         with self._lock:
             self._subscribers.append(sub)
         return sub.queue, sub

@@ -81,7 +81,8 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         motion = MotionService(hub, built.robot, rate_hz=settings.control_rate_hz,
                                max_joint_speed=settings.max_joint_speed, path_step=settings.path_check_step)
         hub.publish(motion.initial_part())
-        force_stream = ForceStream(hub, built.config, _servo_calibration(settings))
+        force_stream = ForceStream(hub, built.config, _servo_calibration(settings),
+                                   control_rate_hz=settings.control_rate_hz)
         motion.on_reading.append(force_stream.on_reading)
         previews = PreviewService(hub, built.cameras, rate_hz=settings.camera_rate_hz,
                                   preview_width=settings.preview_width)
