@@ -13,6 +13,8 @@ import sys
 
 from model.errors import InvalidRequest, NotConverged, TriRodError
 
+from .parser import Parser
+
 # Command modules, in the order they appear in --help.
 COMMAND_MODULES = (
     "app.cli.solve",
@@ -27,7 +29,7 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="trirod",
         description="TriRod parallel continuum robot: model, estimation, hardware, dashboard.",
     )

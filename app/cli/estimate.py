@@ -23,6 +23,7 @@ import numpy as np
 from app.contracts.estimates import Estimate
 
 from .images import read_images
+from .parser import Parser
 from model import load_config
 from model.imaging.camera import load_cameras
 from model.imaging.views import check_cameras_see_robot
@@ -36,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("estimate", help="estimate joints or external force from camera images")
     kinds = p.add_subparsers(dest="kind", metavar="KIND")
     kinds.required = True
-    common = argparse.ArgumentParser(add_help=False)
+    common = Parser(add_help=False)
     common.add_argument("--images", nargs="+", required=True, metavar="IMAGE",
                         help="one image per camera, in the calibration file's order")
     common.add_argument("--calib", required=True, metavar="CAMS.json", help="camera calibration (design.md s. 5)")
