@@ -85,8 +85,8 @@ def _request(port: int, method: str, path: str, body: Any = None, timeout: float
 class _Server:
     """``trirod serve`` in a subprocess on a free loopback port."""
 
-    def __init__(self) -> None:
-        self.port = _free_port()
+    def __init__(self, port: int | None = None) -> None:
+        self.port = port or _free_port()
         self.data_dir = tempfile.mkdtemp(prefix="trirod-bench-")
         self.log = open(Path(self.data_dir) / "serve.log", "w+")
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))

@@ -25,12 +25,22 @@ the same filter without the currents, to show what the currents add):
 Stream: the publisher behind a loopback WebSocket at 100 Hz on the simulated robot in real
 time, received by ``docs/force_stream_client.py`` in its own process: rate and latency from
 the servo read to the message and to the client's receipt.
+
+Case ``dashboard`` (issue 23): ``trirod serve`` as ``make serve`` runs it (simulated robot,
+no servo calibration, the twin's cameras) in a subprocess; a seeded random sequence of
+moves (the whole joint box, refused goals skipped), rests and load changes goes through the
+REST API while an untared force tracking run feeds vision into the filter (stopped for a
+while in the middle: no vision), and every message of ``WS /api/force/ws`` is scored
+against the load in effect at its reading: the fraction whose 2-sigma band covers the true
+force (each component), the fraction that says it measures the force, and what the vision
+estimates' own errors were.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import queue
 import statistics
 import subprocess
@@ -61,6 +71,9 @@ HOLD_S = 1.5
 """Each mass hangs this long; the last 0.5 s are scored (a settled estimate, as the paper's)."""
 CHI2_3_99 = 11.34
 ROOT = Path(__file__).resolve().parents[1]
+CASES = ("protocol", "dashboard")
+"""``protocol``: the paper's loads, the trajectories, occlusion and the stream (in process, a
+virtual clock); ``dashboard``: the fused band against the truth through ``trirod serve``."""
 
 
 class VirtualClock:
@@ -355,8 +368,177 @@ def _ms(xs: list[float]) -> dict[str, float]:
     return {"median": 1e3 * s["median_s"], "p95": 1e3 * s["p95_s"], "max": 1e3 * s["max_s"], "n": s["n"]}
 
 
+# ------------------------------------------------------------------------ the dashboard's band
+def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
+    """The fused 2-sigma band against the true force through ``trirod serve`` (see the module)."""
+    from websockets.sync.client import connect
+
+    from bench.dashboard import _request, _Server
+
+    rng = np.random.default_rng([seed, 23])
+    server = _Server(int(os.environ.get("TRIROD_BENCH_PORT", "0")) or None)  # default: any free port
+    msgs: list[tuple[float, dict]] = []
+    stop = threading.Event()
+
+    def reader() -> None:
+        with connect(f"ws://127.0.0.1:{server.port}/api/force/ws?rate_hz=100", compression=None) as ws:
+            while not stop.is_set():
+                try:
+                    text = ws.recv(timeout=1.0)
+                except TimeoutError:
+                    continue
+                msgs.append((time.time(), json.loads(text)))
+
+    loads: list[tuple[float, float, np.ndarray]] = []  # (request sent, answered, force) [Unix s]
+    moves = refused = 0
+    try:
+        _, sim = _request(server.port, "GET", "/api/simulation")
+        loads.append((0.0, 0.0, np.asarray(sim["force_n"], float)))
+        thread = threading.Thread(target=reader, daemon=True)
+        thread.start()
+
+        def track(tare: bool) -> str:
+            code, run_ = _request(server.port, "POST", "/api/estimations",
+                                  {"kind": "force", "options": {"track": True, "tare": tare, "duration_s": 3600}})
+            if code != 201:
+                raise RuntimeError(f"a force tracking run was refused ({code}): {run_}")
+            return run_["id"]
+
+        def set_load(f) -> None:
+            t0 = time.time()
+            code, body = _request(server.port, "PUT", "/api/simulation/load", {"force_n": [float(v) for v in f]})
+            if code == 200:
+                loads.append((t0, time.time(), np.asarray(body["force_n"], float)))
+
+        def random_load() -> np.ndarray:
+            mass = float(rng.choice([0.0, 0.0092, 0.02, 0.03, 0.05, 0.0645]))
+            return np.array([rng.normal(0, 0.05), rng.normal(0, 0.05), -G * mass])
+
+        def wait_run(run_id_: str) -> dict:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                _, r = _request(server.port, "GET", f"/api/estimations/{run_id_}")
+                if r["status"] in ("done", "failed", "cancelled", "interrupted"):
+                    return r
+                time.sleep(0.2)
+            raise RuntimeError(f"run {run_id_} did not finish")
+
+        # phase 1, untared: moves over the whole joint box, rests, loads; no vision for a while
+        run_id = track(False)
+        t_start = time.monotonic()
+        untared_s = 0.7 * seconds
+        blind = (0.45 * untared_s, 0.65 * untared_s)  # no tracking run: no vision
+        tracking = True
+        while time.monotonic() - t_start < untared_s:
+            el = time.monotonic() - t_start
+            if tracking and blind[0] <= el < blind[1]:
+                _request(server.port, "DELETE", f"/api/estimations/{run_id}")
+                tracking = False
+            elif not tracking and el >= blind[1]:
+                run_id, tracking = track(False), True
+            event = rng.choice(["move", "rest", "load"], p=[0.45, 0.3, 0.25])
+            if event == "move":
+                for _ in range(5):
+                    code, _ = _request(server.port, "PUT", "/api/joints",
+                                       {"q_deg": [float(v) for v in rng.uniform(0.0, 90.0, 3)]})
+                    moves += code == 200
+                    refused += code != 200
+                    if code == 200:
+                        break
+            elif event == "load":
+                set_load(random_load())
+            time.sleep(float(rng.uniform(1.5, 5.0)))
+        _request(server.port, "DELETE", f"/api/estimations/{run_id}")
+        # phase 2, tared (the paper's workflow): unloaded reference at a pose, then loads there
+        t_tared = time.time()
+        set_load((0.0, 0.0, 0.0))
+        _request(server.port, "PUT", "/api/joints", {"q_deg": [float(v) for v in rng.uniform(15.0, 35.0, 3)]})
+        moves += 1
+        code, ref = _request(server.port, "POST", "/api/estimations",
+                             {"kind": "joints", "options": {"set_reference": True}})
+        ref = wait_run(ref["id"]) if code == 201 else ref
+        if not (isinstance(ref, dict) and ref.get("status") == "done"):
+            raise RuntimeError(f"the unloaded reference failed: {ref}")
+        run_id = track(True)
+        t_end = time.monotonic() + (seconds - untared_s)
+        while time.monotonic() < t_end:
+            time.sleep(float(rng.uniform(1.5, 5.0)))
+            set_load(random_load())
+        _request(server.port, "DELETE", f"/api/estimations/{run_id}")
+    finally:
+        stop.set()
+        server.close()
+    # score each message against the load in effect at its reading
+    rows = []
+    for _, m in msgs:
+        tw = m["wall_time"]
+        if tw is None:
+            continue
+        k = max(i for i, (a, _, _) in enumerate(loads) if a <= tw)
+        if k > 0 and tw <= loads[k][1]:
+            continue  # the load changed during this request: which one the reading saw is unknown
+        rows.append((loads[k][2], m))
+    f_true = np.array([r[0] for r in rows])
+    fused = np.array([r[1]["fused"]["force_n"] for r in rows])
+    sd = np.array([r[1]["fused"]["sd_n"] for r in rows])
+    info = np.array([r[1]["information"]["force"] for r in rows])
+    covered = np.all(np.abs(fused - f_true) <= 2.0 * sd, axis=1)
+    err = np.linalg.norm(fused - f_true, axis=1)
+    tared = np.array([r[1]["wall_time"] >= t_tared for r in rows])
+
+    def phase(sel: np.ndarray) -> dict[str, Any]:
+        inf = info & sel
+        return {"messages": int(sel.sum()), "fused_2sd_coverage": float(covered[sel].mean()) if sel.any() else math.nan,
+                "informative_fraction": float(info[sel].mean()) if sel.any() else math.nan,
+                "fused_2sd_coverage_where_informative": float(covered[inf].mean()) if inf.any() else math.nan,
+                "fused_error_where_informative_n": _stats(err[inf]) if inf.any() else None,
+                "fused_sd_max_where_informative_median_n": float(np.median(sd[inf].max(axis=1))) if inf.any() else None}
+
+    # the vision estimates themselves (each once), against the load at their capture
+    seen, verr = set(), []
+    for f, m in rows:
+        v = m["vision"]
+        if v is None or v["t_capture"] in seen:
+            continue
+        seen.add(v["t_capture"])
+        verr.append((np.asarray(v["force_n"]) - f, np.asarray(v["sd_n"]), v["accepted"]))
+    out = {
+        "seconds": seconds, "messages": len(msgs), "scored": len(rows), "moves": moves, "moves_refused": refused,
+        "load_changes": len(loads) - 1, "blind_window_s": list(blind),
+        "fused_2sd_coverage": float(covered.mean()) if rows else math.nan,
+        "informative_fraction": float(info.mean()) if rows else math.nan,
+        "fused_2sd_coverage_where_informative": float(covered[info].mean()) if info.any() else math.nan,
+        "fused_error_where_informative_n": _stats(err[info]) if info.any() else None,
+        "fused_sd_max_where_informative_median_n": float(np.median(sd[info].max(axis=1))) if info.any() else None,
+        "servo_model": rows[-1][1]["servo_model"] if rows else None,
+        "untared_phase": phase(~tared), "tared_phase": phase(tared),
+        "vision_estimates": len(verr),
+        "vision_error_n": _stats([float(np.linalg.norm(e)) for e, _, _ in verr]),
+        "vision_within_2sd_plus_untared_floor": float(np.mean([np.all(np.abs(e) <= 2 * np.hypot(s_, 0.3))
+                                                               for e, s_, _ in verr])) if verr else math.nan,
+    }
+    log(f"  dashboard: {out['scored']} messages scored, 2-sd coverage {out['fused_2sd_coverage']:.3f}, "
+        f"informative {out['informative_fraction']:.3f}, {out['vision_estimates']} vision estimates, "
+        f"{moves} moves ({refused} refused), {out['load_changes']} load changes")
+    return out
+
+
 # ------------------------------------------------------------------------------- the bench
 def run(args) -> dict[str, Any]:
+    quick = bool(getattr(args, "quick", False))
+    seed = int(getattr(args, "seed", 0))
+    cases = tuple(getattr(args, "case", None) or CASES)
+    out: dict[str, Any] = {"benchmark": "fusion", "quick": quick, "seed": seed, "machine": machine_info()}
+    if "protocol" in cases:
+        out.update(run_protocol(args))
+    if "dashboard" in cases:
+        print("dashboard: the fused band through trirod serve", file=sys.stderr, flush=True)
+        out["dashboard"] = measure_dashboard(60.0 if quick else 180.0, seed,
+                                             lambda msg: print(msg, file=sys.stderr, flush=True))
+    return out
+
+
+def run_protocol(args) -> dict[str, Any]:
     from hardware import make_simulated_robot
     from hardware.servo_calibration import (
         CalibrationPlan,

@@ -123,6 +123,21 @@ class ForceBandState(Public):
     """One standard deviation of each component [N]."""
 
 
+class ForceInformationState(Public):
+    """Whether the fused force measures the force (``model.fusion.force_verdict``)."""
+
+    force: bool
+    """False where the fused band is wider than the force: show no number, show ``reason``."""
+    reason: str
+
+
+class ServoModelState(Public):
+    calibrated: bool
+    """The servos' inverse model comes from ``trirod calibrate servos``; false: the datasheet's
+    constants, and the currents are not fused."""
+    source: str
+
+
 class ForceSourcesState(Public):
     """The force stream's latest message, reduced (the full one: ``WS /api/force/ws``)."""
 
@@ -134,6 +149,8 @@ class ForceSourcesState(Public):
     sources: list[str]
     """What the fused value used (e.g. ["currents", "vision"])."""
     vision_age_s: float | None
+    information: ForceInformationState
+    servo_model: ServoModelState
 
 
 class StatePublic(Public):

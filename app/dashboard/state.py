@@ -12,12 +12,14 @@ from app.contracts.state import (
     CamerasState,
     EstimatesState,
     ForceBandState,
+    ForceInformationState,
     ForceSourcesState,
     JointsState,
     ModelState,
     PlatformState,
     ReferenceState,
     RobotState,
+    ServoModelState,
     SimulationState,
     StatePublic,
     StopState,
@@ -49,7 +51,8 @@ def public_state(snap) -> StatePublic:
             commanded_rad=vec(m.q_goal), commanded_deg=deg(m.q_goal),
             setpoint_rad=vec(m.q_setpoint), setpoint_deg=deg(m.q_setpoint),
             present_rad=vec(m.q_present), present_deg=deg(m.q_present),
-            moving=m.moving, stale=m.stale, read_age_s=round(max(0.0, now_mono - m.read_monotonic), 4),
+            moving=m.moving, stale=m.stale,
+            read_age_s=round(max(0.0, now_mono - m.read_monotonic), 4),  # each response: Hub.state_json
             safe_band_rad=[vec(b) for b in band], safe_band_deg=[deg(b) for b in band],
         ),
         platform=PlatformState(position_m=vec(model.platform_position), rotation_vector_rad=vec(model.rotation_vector)),
@@ -93,4 +96,6 @@ def _band(band) -> ForceBandState | None:
 def _sources(msg) -> ForceSourcesState:
     return ForceSourcesState(t=float(msg.t), fused=_band(msg.fused), currents=_band(msg.currents),
                              vision=None if msg.vision is None else _band(msg.vision.band),
-                             sources=list(msg.sources), vision_age_s=msg.vision_age_s)
+                             sources=list(msg.sources), vision_age_s=msg.vision_age_s,
+                             information=ForceInformationState(**msg.information.to_dict()),
+                             servo_model=ServoModelState(**msg.servo_model.to_dict()))

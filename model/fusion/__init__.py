@@ -14,5 +14,8 @@ from .kalman import vision_measurement as vision_measurement
 from .messages import FORCE_MESSAGE_SCHEMA as FORCE_MESSAGE_SCHEMA
 from .messages import ForceBand as ForceBand
 from .messages import ForceMessage as ForceMessage
+from .messages import ForceVerdict as ForceVerdict
+from .messages import ServoModel as ServoModel
+from .messages import force_verdict as force_verdict
 from .messages import VisionReport as VisionReport
 from .publisher import ForcePublisher as ForcePublisher

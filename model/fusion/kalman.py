@@ -51,8 +51,8 @@ import numpy as np
 
 from ..errors import InvalidRequest
 
-NF, NR, NM = slice(0, 3), slice(3, 6), slice(6, 9)
-N_STATE = 9
+NF, NR, NM, NB = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+N_STATE = 12
 _DIAG = np.arange(N_STATE)
 _I3 = np.eye(3)
 
@@ -86,11 +86,22 @@ class FusionOptions:
     vision_floor_tared: float = 0.002
     """Sd added to each component of a tared vision estimate [N] (compliance error left)."""
     vision_floor_untared: float = 0.30
-    """Sd added to each component of an untared vision estimate [N] (the model's static mismatch)."""
+    """Sd of an untared vision estimate's bias [N] (the model's static mismatch): a state of
+    the filter (``b``), the same from frame to frame at one pose, so that averaging untared
+    estimates never narrows the band below it."""
+    vision_bias_length: float = 0.3
+    """Joint motion [rad] over which an untared estimate's bias decorrelates (a Gauss-Markov
+    process in the joints' path length, stationary sd ``vision_floor_untared``)."""
     vision_gate: float = 25.0
     """Normalised innovation squared above which a vision estimate is held back (3 dof: p ~ 1e-5)."""
     history_s: float = 2.0
     """How far back a vision estimate's capture time may lie [s]."""
+    unobserved_after_s: float = 1.0
+    """Without a fused measurement (vision, or currents of a moving servo) for this long [s],
+    nothing says what the force is now: a load may be hung at any moment."""
+    unobserved_rate_sd: float = 1.0
+    """The force's random walk once unobserved that long [N / sqrt(s)], until its variance is
+    back at the prior's (``initial_force_sd``): a held estimate does not keep a narrow band."""
     use_currents: bool = True
     """False: the servo readings only advance time (a vision-only filter, for comparison)."""
 
@@ -145,18 +156,22 @@ class VisionMeasurement:
     force: np.ndarray
     """(3,) [N]."""
     covariance: np.ndarray
-    """(3, 3) [N^2], the floor already added (see :func:`vision_measurement`)."""
+    """(3, 3) [N^2], a tared estimate's floor already added (see :func:`vision_measurement`)."""
     components: tuple[int, ...] = (0, 1, 2)
     """Which components it measures (``(2,)`` for an fz-only estimate)."""
     reliable: bool = True
     message: str = ""
+    tared: bool = True
+    """Measured against an unloaded reference: ``z = f + w``; untared: ``z = f + b + w``, ``b``
+    the model's static mismatch (a state)."""
 
 
 def vision_measurement(estimate, time: float, options: FusionOptions | None = None) -> VisionMeasurement:
     """A :class:`VisionMeasurement` from a ``model.estimation.ForceEstimate`` captured at ``time``.
 
     Components with zero variance (held fixed, e.g. fx, fy of an fz-only estimate) are not
-    measured. The floor of ``options`` (tared or untared) is added to the covariance.
+    measured. A tared estimate's floor is added to its covariance; an untared one's mismatch
+    is the filter's bias state.
     """
     o = options or FusionOptions()
     f = np.asarray(estimate.force, dtype=float).reshape(3)
@@ -165,11 +180,12 @@ def vision_measurement(estimate, time: float, options: FusionOptions | None = No
     comps = tuple(int(i) for i in range(3) if cov[i, i] > 0) if estimate.covariance is not None else (0, 1, 2)
     if not comps:
         comps = (0, 1, 2)
-    floor = o.vision_floor_tared if estimate.tared else o.vision_floor_untared
-    cov = cov + floor**2 * np.eye(3)
+    if estimate.tared:
+        cov = cov + o.vision_floor_tared**2 * np.eye(3)
     ok = bool(estimate.converged and estimate.reliable and np.all(np.isfinite(f[list(comps)]))
               and np.all(np.isfinite(cov)))
-    return VisionMeasurement(float(time), f, cov, comps, ok, "" if ok else (estimate.message or "unreliable"))
+    return VisionMeasurement(float(time), f, cov, comps, ok, "" if ok else (estimate.message or "unreliable"),
+                             bool(estimate.tared))
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,9 +222,24 @@ class _Entry:
     meas: CurrentsMeasurement | VisionMeasurement
     x: np.ndarray = field(repr=False)
     P: np.ndarray = field(repr=False)
-    nis: np.ndarray = field(default_factory=lambda: np.zeros(5), repr=False)
+    nis: np.ndarray = field(default_factory=lambda: _initial_aux(), repr=False)
     """The currents' step detector after this entry: the running mean of the whitened
-    innovation (3), its test statistic (1) and whether a change is under way (1)."""
+    innovation (3), its test statistic (1) and whether a change is under way (1); then the
+    time of the latest fused measurement (1, -inf: none)."""
+
+
+@dataclass(frozen=True, eq=False)
+class _Doubt:
+    """A vision estimate outside the gate, held as a possible step: until the next estimate
+    decides, the force's covariance covers it too (the state is not moved)."""
+
+    time: float
+    components: tuple[int, ...]
+    innovation: np.ndarray
+
+
+def _initial_aux() -> np.ndarray:
+    return np.array([0.0, 0.0, 0.0, 0.0, 0.0, -math.inf])
 
 
 class ForceFusion:
@@ -230,7 +261,7 @@ class ForceFusion:
         self._vision_time: float | None = None
         self._rejected = ""
         self._candidate: VisionMeasurement | None = None
-        self._nis = np.zeros(5)
+        self._nis = _initial_aux()
         self.counts = {"currents": 0, "vision_fused": 0, "vision_rejected": 0, "vision_steps": 0}
 
     # ------------------------------------------------------------------ public
@@ -250,7 +281,7 @@ class ForceFusion:
         if self._t is None:
             self._initialise(m)
         else:
-            self._x, self._P = self._predict(self._x, self._P, dt, m, reset=True, nis=self._nis)
+            self._x, self._P = self._predict(self._x, self._P, dt, m, reset=True, nis=self._nis, t_end=m.time)
         self._x, self._P, self._nis = self._update_currents(self._x, self._P, m, self._nis, dt)
         self._t = m.time
         self._last_motion = m
@@ -260,7 +291,11 @@ class ForceFusion:
         return self._output(used, consume=True)
 
     def add_vision(self, v: VisionMeasurement) -> bool:
-        """Fuse a vision estimate at its capture time; True if it was fused."""
+        """Fuse a vision estimate at its capture time; True if it was fused.
+
+        One outside the gate is not fused, but from its capture time on the force's covariance
+        also covers it (a load may have been hung): the next estimate decides (it agrees with
+        it: a step, taken; with the state: an outlier, and the band narrows again)."""
         if not v.reliable:
             return self._reject(f"unreliable: {v.message}")
         if self._t is None or not self._history:
@@ -268,48 +303,70 @@ class ForceFusion:
         if v.time < self._history[0].time:
             return self._reject(f"too old ({self._t - v.time:.3f} s, history {self.options.history_s} s)")
         if v.time > self._t:  # captured after the latest reading (clocks apart): fuse it now
-            v = VisionMeasurement(self._t, v.force, v.covariance, v.components, v.reliable, v.message)
+            v = VisionMeasurement(self._t, v.force, v.covariance, v.components, v.reliable, v.message, v.tared)
         entries = list(self._history)
         k = max(i for i, e in enumerate(entries) if e.time <= v.time)  # fuse after entry k
         base = entries[k]
-        nxt = next((e.meas for e in entries[k + 1 :] if isinstance(e.meas, CurrentsMeasurement)), self._last_motion)
+        nxt = self._next_currents(entries, k)
         nis = base.nis
-        x, P = self._predict(base.x, base.P, v.time - base.time, nxt, reset=False, nis=nis)
+        x, P = self._predict(base.x, base.P, v.time - base.time, nxt, reset=False, nis=nis, t_end=v.time)
         vnis, innov, _ = self._innovation(x, P, v)
-        step = False
         if vnis > self.options.vision_gate:
-            cand = self._candidate
-            if cand is None or not self._agree(cand, v):
-                self._candidate = v
-                return self._reject(f"outside the gate (NIS {vnis:.1f}); held as a possible step")
-            step = True  # two estimates agree on a change the filter had not seen
+            self._candidate = v
+            doubt = _Doubt(v.time, tuple(v.components), innov)
+            self._replay(entries, k, doubt, self._apply_doubt(x, P, doubt), nis, nxt)
+            return self._reject(f"outside the gate (NIS {vnis:.1f}); held as a possible step")
+        cand = self._candidate
+        if cand is not None and self._agree(cand, v):
+            self.counts["vision_steps"] += 1  # two estimates agree on a change the filter had not seen
         self._candidate = None
-        if step:
-            idx = list(v.components)
-            P = P.copy()
-            P[idx, idx] += innov**2
-            self.counts["vision_steps"] += 1
         x, P = self._update_vision(x, P, v)
-        # replay everything after the vision estimate
-        new = entries[: k + 1] + [_Entry(v.time, v, x.copy(), P.copy(), nis)]
-        t_prev, t_cur = v.time, base.time if isinstance(base.meas, CurrentsMeasurement) else v.time
-        for e in entries[k + 1 :]:
-            if isinstance(e.meas, CurrentsMeasurement):
-                x, P = self._predict(x, P, e.time - t_prev, e.meas, reset=True, nis=nis)
-                x, P, nis = self._update_currents(x, P, e.meas, nis, e.time - t_cur)
-                t_cur = e.time
-            else:
-                x, P = self._predict(x, P, e.time - t_prev, nxt, reset=False, nis=nis)
-                x, P = self._update_vision(x, P, e.meas)
-            new.append(_Entry(e.time, e.meas, x.copy(), P.copy(), nis))
-            t_prev = e.time
-        self._history = deque(new)
-        self._x, self._P, self._nis = x, P, nis
+        nis = nis.copy()
+        nis[5] = v.time
+        self._replay(entries, k, v, (x, P), nis, nxt)
         self._vision_since_output = True
         self._vision_time = v.time if self._vision_time is None else max(self._vision_time, v.time)
         self._rejected = ""
         self.counts["vision_fused"] += 1
         return True
+
+    @staticmethod
+    def _next_currents(entries: list[_Entry], k: int) -> CurrentsMeasurement | None:
+        return next((e.meas for e in entries[k + 1 :] if isinstance(e.meas, CurrentsMeasurement)), None)
+
+    def _replay(self, entries: list[_Entry], k: int, meas, xp: tuple[np.ndarray, np.ndarray], nis: np.ndarray,
+                nxt: CurrentsMeasurement | None) -> None:
+        """The history with ``meas`` inserted after entry ``k`` (its state ``xp``) and every later
+        entry applied again from there; the filter's state becomes the last one."""
+        x, P = xp
+        nxt = nxt if nxt is not None else self._last_motion
+        new = entries[: k + 1] + [_Entry(meas.time, meas, x.copy(), P.copy(), nis)]
+        t_prev = meas.time
+        t_cur = entries[k].time if isinstance(entries[k].meas, CurrentsMeasurement) else meas.time
+        for e in entries[k + 1 :]:
+            if isinstance(e.meas, CurrentsMeasurement):
+                x, P = self._predict(x, P, e.time - t_prev, e.meas, reset=True, nis=nis, t_end=e.time)
+                x, P, nis = self._update_currents(x, P, e.meas, nis, e.time - t_cur)
+                t_cur = e.time
+            else:
+                x, P = self._predict(x, P, e.time - t_prev, nxt, reset=False, nis=nis, t_end=e.time)
+                if isinstance(e.meas, _Doubt):
+                    x, P = self._apply_doubt(x, P, e.meas)
+                else:
+                    x, P = self._update_vision(x, P, e.meas)
+                    nis = nis.copy()
+                    nis[5] = e.time
+            new.append(_Entry(e.time, e.meas, x.copy(), P.copy(), nis))
+            t_prev = e.time
+        self._history = deque(new)
+        self._x, self._P, self._nis = x, P, nis
+
+    @staticmethod
+    def _apply_doubt(x: np.ndarray, P: np.ndarray, d: _Doubt) -> tuple[np.ndarray, np.ndarray]:
+        P = P.copy()
+        idx = list(d.components)
+        P[idx, idx] += np.asarray(d.innovation) ** 2
+        return x, P
 
     # ------------------------------------------------------------- internals
     def _reject(self, why: str) -> bool:
@@ -333,6 +390,7 @@ class ForceFusion:
         self._P[NF, NF] = o.initial_force_sd**2 * np.eye(3)
         self._P[NR, NR] = np.diag(m.friction_var)
         self._P[NM, NM] = np.diag(m.bias_var)
+        self._P[NB, NB] = o.vision_floor_untared**2 * _I3
 
     def _push(self, e: _Entry) -> None:
         self._history.append(e)
@@ -341,11 +399,18 @@ class ForceFusion:
             self._history.popleft()
 
     def _predict(self, x: np.ndarray, P: np.ndarray, dt: float, m: CurrentsMeasurement | None,
-                 *, reset: bool, nis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                 *, reset: bool, nis: np.ndarray, t_end: float) -> tuple[np.ndarray, np.ndarray]:
+        """From ``t_end - dt`` to ``t_end``. Once nothing has been fused for
+        ``unobserved_after_s``, the force's random walk opens to ``unobserved_rate_sd`` until
+        its variance is the prior's again."""
         o = self.options
         dt = max(0.0, float(dt))
         rate = o.step_rate_sd if (o.use_currents and nis[4] > 0) else o.force_rate_sd
+        opened = max(0.0, t_end - max(t_end - dt, float(nis[5]) + o.unobserved_after_s))
         qf = rate**2 * dt
+        if opened > 0.0:
+            room = o.initial_force_sd**2 - float(np.max(np.diag(P)[NF]))
+            qf += min(max(room, 0.0), o.unobserved_rate_sd**2 * opened)
         # the force's random walk enters f and, with the opposite sign through J, each resting
         # servo's friction (its gears absorb the change): Q = qf G G^T + diag(...)
         G = np.zeros((N_STATE, 3))
@@ -361,6 +426,14 @@ class ForceFusion:
             diag[6:9] = o.mismatch_time_sd**2 * dt
         P = P + qf * (G @ G.T)
         P[_DIAG, _DIAG] += diag
+        if m is not None and o.vision_bias_length > 0:  # the untared bias decorrelates along the path
+            a = math.exp(-float(np.sum(m.speed)) * dt / o.vision_bias_length)
+            if a < 1.0:
+                x = x.copy()
+                x[NB] *= a
+                P[NB, :] *= a
+                P[:, NB] *= a
+                P[NB, NB] += (1.0 - a * a) * o.vision_floor_untared**2 * _I3
         if m is not None and reset and m.reset.any():
             x = x.copy()
             for i in np.flatnonzero(m.reset):
@@ -391,8 +464,8 @@ class ForceFusion:
         rows = np.flatnonzero(m.moving)
         w = 1.0 - math.exp(-dt / self.options.step_window_s) if dt > 0 else 1.0
         if rows.size == 0:  # every servo held by its gears: the currents say nothing of the force now
-            return x, P, np.array([*(nis[:3] * (1.0 - w)), 0.0, 0.0])
-        H = np.hstack((m.J, _I3, _I3))[rows]
+            return x, P, np.array([*(nis[:3] * (1.0 - w)), 0.0, 0.0, nis[5]])
+        H = np.hstack((m.J, _I3, _I3, np.zeros((3, 3))))[rows]
         R = np.diag(m.white_var[rows])
         PHt = P @ H.T
         S = H @ PHt + R
@@ -406,13 +479,15 @@ class ForceFusion:
         stat = float(mean @ mean) / (3.0 * w / (2.0 - w))
         o = self.options
         active = stat > o.step_nis or (nis[4] > 0 and stat > o.step_release)
-        return x, 0.5 * (P + P.T), np.array([*mean, stat, float(active)])
+        return x, 0.5 * (P + P.T), np.array([*mean, stat, float(active), m.time])
 
     @staticmethod
     def _vision_H(v: VisionMeasurement) -> np.ndarray:
         idx = list(v.components)
         H = np.zeros((len(idx), N_STATE))
         H[np.arange(len(idx)), idx] = 1.0
+        if not v.tared:
+            H[np.arange(len(idx)), [9 + i for i in idx]] = 1.0
         return H
 
     def _innovation(self, x: np.ndarray, P: np.ndarray, v: VisionMeasurement) -> tuple[float, np.ndarray, np.ndarray]:

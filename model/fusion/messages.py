@@ -7,7 +7,9 @@ One message per servo reading (the control rate), for a haptic master and for th
      "currents": {"force_n": [...], "sd_n": [...], "covariance_n2": [...], "moving": [b, b, b]} | null,
      "vision":   {"force_n": [...], "sd_n": [...], "covariance_n2": [...], "t_capture": ..., "age_s": ...,
                   "components": [0, 1, 2], "tared": b, "accepted": b, "reason": "..."} | null,
-     "sources": ["currents", "vision"], "vision_age_s": 0.21 | null, "q_rad": [q1, q2, q3]}
+     "sources": ["currents", "vision"], "vision_age_s": 0.21 | null, "q_rad": [q1, q2, q3],
+     "information": {"force": true | false, "reason": "..."},
+     "servo_model": {"calibrated": true | false, "source": "..."}}
 
 ``t`` is the server's monotonic clock at the servo read the message belongs to and
 ``wall_time`` the same instant as Unix time (for a client on another machine: latency is
@@ -16,6 +18,14 @@ filter's estimate; ``currents`` the force from this reading's currents alone (fr
 included in its covariance); ``vision`` the latest vision estimate received (``accepted``:
 fused; ``reason`` why not). ``sources``: what the fused estimate rests on since the previous
 message. Bands: ``sd_n`` (1 sd per component), or the full covariance.
+
+``information`` is the verdict a display must follow (:func:`force_verdict`, the one rule):
+``force`` false where the fused band is wider than the force (its largest sd exceeds ``|F|``),
+the value then being no measurement of the force, with ``reason`` saying why (no vision
+estimate lately, currents that carry none: servos at rest inside their stiction band, or an
+uncalibrated servo model). ``servo_model`` says whether the servos' inverse model is
+calibrated (``trirod calibrate servos``): without it the currents are not fused, and
+``currents.informative`` is false.
 """
 
 from __future__ import annotations
@@ -59,6 +69,42 @@ class ForceBand:
         return {"force_n": _vec(self.force), "sd_n": _vec(self.sd), "covariance_n2": _mat(self.covariance)}
 
 
+@dataclass(frozen=True)
+class ForceVerdict:
+    """Whether a force band measures the force: ``force`` false where the band is wider than
+    the force itself (see :func:`force_verdict`), ``reason`` then says why."""
+
+    force: bool
+    reason: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"force": bool(self.force), "reason": self.reason}
+
+
+def force_verdict(band: ForceBand, why: str = "") -> ForceVerdict:
+    """The one rule: a band measures the force only where its largest sd is below ``|F|``.
+
+    ``why``: what the estimate lacks (a missing source), added to the reason when it does not."""
+    norm = float(np.linalg.norm(band.force))
+    sd = float(np.max(band.sd))
+    if np.isfinite(norm) and np.isfinite(sd) and sd < norm:
+        return ForceVerdict(True, "")
+    reason = f"no force information: the band (1 sd {sd:.3f} N) is wider than the force ({norm:.3f} N)"
+    return ForceVerdict(False, reason + (f"; {why}" if why else ""))
+
+
+@dataclass(frozen=True)
+class ServoModel:
+    """The servos' inverse model the currents go through."""
+
+    calibrated: bool
+    """From a servo calibration (``trirod calibrate servos``), not the datasheet's constants."""
+    source: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"calibrated": bool(self.calibrated), "source": self.source}
+
+
 @dataclass(frozen=True, eq=False)
 class VisionReport:
     """The latest vision estimate the publisher received."""
@@ -91,11 +137,19 @@ class ForceMessage:
     vision_age_s: float | None
     q: np.ndarray
     """(3,) joints of the reading [rad]."""
+    information: ForceVerdict = ForceVerdict(False, "no force information")
+    """Whether ``fused`` measures the force (:func:`force_verdict`)."""
+    servo_model: ServoModel = ServoModel(False, "nominal")
+    currents_informative: bool = False
+    """The currents carry force information at this reading (a calibrated servo model, a servo sliding)."""
+    currents_reason: str = ""
+    """Why they do not ('' when they do)."""
 
     def to_dict(self) -> dict[str, Any]:
         cur = None
         if self.currents is not None:
-            cur = {**self.currents.to_dict(), "moving": [bool(b) for b in (self.currents_moving or (False,) * 3)]}
+            cur = {**self.currents.to_dict(), "moving": [bool(b) for b in (self.currents_moving or (False,) * 3)],
+                   "informative": bool(self.currents_informative), "reason": self.currents_reason}
         vis = None
         if self.vision is not None:
             v = self.vision
@@ -106,7 +160,8 @@ class ForceMessage:
                 "wall_time": _finite_or_none(self.wall_time), "frame": "world",
                 "fused": self.fused.to_dict(), "currents": cur, "vision": vis,
                 "sources": list(self.sources), "vision_age_s": _finite_or_none(self.vision_age_s),
-                "q_rad": _vec(self.q)}
+                "q_rad": _vec(self.q), "information": self.information.to_dict(),
+                "servo_model": self.servo_model.to_dict()}
 
     def to_json(self) -> str:
         """Compact JSON (NaN never appears: a non-finite number is an error of the producer)."""
@@ -124,10 +179,15 @@ class ForceMessage:
             vis = VisionReport(band(v), float(v["t_capture"]), tuple(v["components"]), bool(v["tared"]),
                                bool(v["accepted"]), str(v["reason"]))
         cur = d.get("currents")
+        info, servo = d["information"], d["servo_model"]
         return cls(int(d["seq"]), float(d["t"]), d.get("wall_time"), band(d["fused"]),
                    band(cur) if cur is not None else None,
                    tuple(bool(b) for b in cur["moving"]) if cur is not None else None,  # type: ignore[arg-type]
-                   vis, tuple(d["sources"]), d.get("vision_age_s"), np.asarray(d["q_rad"], float))
+                   vis, tuple(d["sources"]), d.get("vision_age_s"), np.asarray(d["q_rad"], float),
+                   ForceVerdict(bool(info["force"]), str(info["reason"])),
+                   ServoModel(bool(servo["calibrated"]), str(servo["source"])),
+                   bool(cur["informative"]) if cur is not None else False,
+                   str(cur["reason"]) if cur is not None else "")
 
 
 _VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
@@ -142,7 +202,7 @@ FORCE_MESSAGE_SCHEMA: dict[str, Any] = {
     "title": "TriRod force stream message (WS /api/force/ws)",
     "type": "object",
     "required": ["type", "seq", "t", "wall_time", "frame", "fused", "currents", "vision", "sources",
-                 "vision_age_s", "q_rad"],
+                 "vision_age_s", "q_rad", "information", "servo_model"],
     "additionalProperties": False,
     "properties": {
         "type": {"const": MESSAGE_TYPE},
@@ -152,9 +212,12 @@ FORCE_MESSAGE_SCHEMA: dict[str, Any] = {
         "frame": {"const": "world"},
         "fused": {"type": "object", "required": list(_BAND), "additionalProperties": False, "properties": _BAND},
         "currents": {"oneOf": [{"type": "null"}, {
-            "type": "object", "required": [*_BAND, "moving"], "additionalProperties": False,
+            "type": "object", "required": [*_BAND, "moving", "informative", "reason"], "additionalProperties": False,
             "properties": {**_BAND, "moving": {"type": "array", "items": {"type": "boolean"}, "minItems": 3,
-                                               "maxItems": 3}}}]},
+                                               "maxItems": 3},
+                           "informative": {"type": "boolean", "description": "the currents carry force information "
+                                           "now (a calibrated servo model and a servo sliding)"},
+                           "reason": {"type": "string", "description": "why they do not ('' when they do)"}}}]},
         "vision": {"oneOf": [{"type": "null"}, {
             "type": "object",
             "required": [*_BAND, "t_capture", "age_s", "components", "tared", "accepted", "reason"],
@@ -171,6 +234,17 @@ FORCE_MESSAGE_SCHEMA: dict[str, Any] = {
         "vision_age_s": {"type": ["number", "null"],
                          "description": "t minus the capture time of the latest fused vision estimate [s]"},
         "q_rad": {**_VEC3, "description": "joints of the servo read [rad]"},
+        "information": {
+            "type": "object", "required": ["force", "reason"], "additionalProperties": False,
+            "description": "the verdict a display follows: show fused as a force only where force is true",
+            "properties": {"force": {"type": "boolean",
+                                     "description": "the fused band is narrower than the force (largest sd < |F|)"},
+                           "reason": {"type": "string", "description": "'no force information: ...' and why"}}},
+        "servo_model": {
+            "type": "object", "required": ["calibrated", "source"], "additionalProperties": False,
+            "properties": {"calibrated": {"type": "boolean", "description": "servo calibration in use "
+                                          "(trirod calibrate servos); false: datasheet constants, currents not fused"},
+                           "source": {"type": "string"}}},
     },
 }
 """JSON Schema (draft 2020-12) of :meth:`ForceMessage.to_dict`."""

@@ -5,11 +5,18 @@ and the fused force, its torque-to-force map (re-linearised when the joints or t
 moved), the inverse servo model's memory and the :class:`~model.fusion.kalman.ForceFusion`
 filter. It reads no clock: the caller passes the reading's time (and, for clients on other
 machines, the same instant as Unix time), and calls it from one thread.
+
+Each message carries the verdict (:func:`~model.fusion.messages.force_verdict`): whether the
+fused band measures the force, and why not. Through an uncalibrated servo model (the
+datasheet's constants) the currents are not fused at all: the units' own friction, torque
+constant and offset differ from the datasheet's by more than the paper's loads cause, so
+the force would be the model's error with too narrow a band.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -26,7 +33,7 @@ from .kalman import (
     VisionMeasurement,
     vision_measurement,
 )
-from .messages import ForceBand, ForceMessage, VisionReport
+from .messages import ForceBand, ForceMessage, ServoModel, VisionReport, force_verdict
 
 RELINEARISE_Q = math.radians(0.25)
 """Joint motion [rad] after which the torque-to-force map is recomputed."""
@@ -36,14 +43,20 @@ class ForcePublisher:
     """Servo readings (and vision estimates) in, :class:`ForceMessage` out.
 
     ``config``: the robot model (nominal or calibrated); ``calibration``: the servos' (from
-    ``trirod calibrate servos``; default: the datasheet's nominal constants).
+    ``trirod calibrate servos``; default: the datasheet's nominal constants, and then the
+    currents are not fused unless ``fuse_uncalibrated``, for comparisons).
     """
 
     def __init__(self, config: RobotConfig, calibration: ServoCalibration | None = None, *,
-                 options: FusionOptions | None = None) -> None:
+                 options: FusionOptions | None = None, fuse_uncalibrated: bool = False) -> None:
         self.config = config
         self.calibration = calibration or nominal_calibration()
-        self.options = options or FusionOptions()
+        self.servo_model = ServoModel(self.calibration.calibrated, self.calibration.source)
+        options = options or FusionOptions()
+        self.currents_fused = options.use_currents and (self.servo_model.calibrated or fuse_uncalibrated)
+        if options.use_currents and not self.currents_fused:
+            options = replace(options, use_currents=False)
+        self.options = options
         self.fusion = ForceFusion(self.options)
         self._memory = MotionMemory.initial()
         self._eq: Equilibrium | None = None
@@ -90,7 +103,19 @@ class ForcePublisher:
                                    np.abs(np.asarray(velocity, dtype=float).reshape(3)))
         fused = self.fusion.update_currents(meas)
         band = ForceBand(cur.force, cur.covariance) if cur.reliable else None
-        return self._message(time, wall_time, q, band, tuple(bool(b) for b in torques.moving), fused)
+        return self._message(time, wall_time, q, band, tuple(bool(b) for b in torques.moving), fused,
+                             self._currents_reason(torques.moving))
+
+    def _currents_reason(self, moving) -> str:
+        """Why this reading's currents carry no force information ('' when they do)."""
+        if not self.currents_fused:
+            if not self.servo_model.calibrated:
+                return ("the servo model is not calibrated (datasheet constants): the currents are not used; "
+                        "run trirod calibrate servos")
+            return "the currents are not used"
+        if not np.any(moving):
+            return "the servos are at rest: their currents sit inside the stiction band, whatever the load"
+        return ""
 
     def add_vision(self, estimate, capture_time: float) -> bool:
         """A vision force estimate (``model.estimation.ForceEstimate``) of frames captured at
@@ -101,8 +126,19 @@ class ForcePublisher:
                                     bool(estimate.tared), ok, "" if ok else self.fusion.estimate().vision_rejected)
         return ok
 
-    def _message(self, time, wall_time, q, band, moving, fused) -> ForceMessage:
+    def _message(self, time, wall_time, q, band, moving, fused, currents_reason: str = "") -> ForceMessage:
         self._seq += 1
         age = None if fused.vision_time is None else float(time) - fused.vision_time
-        return ForceMessage(self._seq, float(time), wall_time, ForceBand(fused.force, fused.covariance), band,
-                            moving, self._vision, fused.sources, age, q)
+        if band is None and not currents_reason:
+            currents_reason = "no torque-to-force map here (the model has no equilibrium, or a singular pose)"
+        fused_band = ForceBand(fused.force, fused.covariance)
+        missing = []
+        if age is None:
+            missing.append("no vision estimate fused yet")
+        elif age > self.options.unobserved_after_s:
+            missing.append(f"the latest vision estimate fused is {age:.1f} s old")
+        if currents_reason:
+            missing.append(currents_reason)
+        return ForceMessage(self._seq, float(time), wall_time, fused_band, band, moving, self._vision, fused.sources,
+                            age, q, force_verdict(fused_band, "; ".join(missing)), self.servo_model,
+                            not currents_reason, currents_reason)

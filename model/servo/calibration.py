@@ -131,6 +131,13 @@ class ServoCalibration:
         if len(self.servos) != 3 or not all(isinstance(s, ServoConstants) for s in self.servos):
             raise ConfigError("servos: expected three servo entries (joints 1-3)")
 
+    @property
+    def calibrated(self) -> bool:
+        """Measured on these servos (``trirod calibrate servos``), not the datasheet's constants:
+        only then do the currents carry force information at the paper's loads (the units'
+        spread of friction, torque constant and offset is larger than the torques they cause)."""
+        return self.source not in ("nominal", "")
+
     def vector(self, name: str) -> np.ndarray:
         """One constant of the three servos as an array (3,)."""
         return np.array([getattr(s, name) for s in self.servos], dtype=float)
