@@ -306,32 +306,83 @@ function renderRun(s) {
 
 const plotBuf = [];  // vision estimates: [t, fx, fy, fz, sx, sy, sz]
 const streamBuf = { fused: [], currents: [] };  // the force stream, 10 per second
+const streamNote = { fused: "", currents: "" };  // why the latest point of a source carries no force information
+const PLOT_COLOURS = ["229,72,77", "48,164,108", "61,139,253"];  // fx, fy, fz
 function plotted_points() {
   const src = $("plot-source").value;
   return src === "vision" ? plotBuf : streamBuf[src];
 }
+// The force plot: fx, fy, fz against time (seconds before the latest point) with their
+// 2-sigma bands, a legend and a time axis. A source whose latest point carries no force
+// information says so over the plot.
 function drawPlot() {
   const c = $("force-plot"), g = c.getContext("2d");
-  g.clearRect(0, 0, c.width, c.height);
-  const plotBuf = plotted_points();
-  if (plotBuf.length < 1) return;
+  const dpr = window.devicePixelRatio || 1;
+  const W = Math.max(200, c.clientWidth || 360), H = Math.max(100, c.clientHeight || 150);
+  if (c.width !== Math.round(W * dpr) || c.height !== Math.round(H * dpr)) { c.width = Math.round(W * dpr); c.height = Math.round(H * dpr); }
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  g.clearRect(0, 0, W, H);
+  const src = $("plot-source").value;
+  const pts = plotted_points();
+  const L = 44, R = 6, T = 18, B = 20;  // room for the value axis, the legend and the time axis
+  g.font = "11px sans-serif"; g.textBaseline = "middle";
+  // legend
+  let lx = L;
+  ["fx", "fy", "fz"].forEach((name, j) => {
+    g.fillStyle = `rgb(${PLOT_COLOURS[j]})`; g.fillRect(lx, 5, 14, 3);
+    g.fillStyle = "#c9ced6"; g.fillText(name, lx + 17, 7); lx += 42;
+  });
+  g.fillStyle = "rgba(154,161,173,0.35)"; g.fillRect(lx, 2, 14, 10);
+  g.fillStyle = "#c9ced6"; g.fillText("± 2σ band [N]", lx + 17, 7);
+  const note = src === "vision" ? "" : streamNote[src];
+  if (pts.length < 1) {
+    g.fillStyle = "#9aa1ad"; g.fillText(note || "no data yet", L, T + (H - T - B) / 2);
+    return;
+  }
+  const tEnd = pts[pts.length - 1][0];
+  const span = Math.max(10, tEnd - pts[0][0]);
   let lo = -0.05, hi = 0.05;
-  for (const p of plotBuf) for (let j = 1; j <= 3; j++) { lo = Math.min(lo, p[j] - 2 * p[j + 3]); hi = Math.max(hi, p[j] + 2 * p[j + 3]); }
-  const x = (k) => plotBuf.length < 2 ? c.width / 2 : 4 + (c.width - 8) * k / (plotBuf.length - 1);
-  const y = (v) => c.height - 4 - (c.height - 8) * (v - lo) / (hi - lo);
-  g.strokeStyle = "#444"; g.beginPath(); g.moveTo(0, y(0)); g.lineTo(c.width, y(0)); g.stroke();
-  ["229,72,77", "48,164,108", "61,139,253"].forEach((rgb, j) => {
+  for (const p of pts) for (let j = 1; j <= 3; j++) { lo = Math.min(lo, p[j] - 2 * p[j + 3]); hi = Math.max(hi, p[j] + 2 * p[j + 3]); }
+  const x = (t) => L + (W - L - R) * (1 - (tEnd - t) / span);
+  const y = (v) => H - B - (H - T - B) * (v - lo) / (hi - lo);
+  // axes: value (lo, 0, hi) and time (seconds before the latest point)
+  g.strokeStyle = "#2f3540"; g.lineWidth = 1; g.fillStyle = "#9aa1ad"; g.textAlign = "right";
+  for (const v of [lo, 0, hi]) {
+    g.beginPath(); g.moveTo(L, y(v)); g.lineTo(W - R, y(v)); g.stroke();
+    g.fillText(v.toFixed(Math.abs(hi - lo) < 0.5 ? 3 : 2), L - 4, y(v));
+  }
+  const step = [1, 2, 5, 10, 20, 30, 60, 120, 300].find((s) => span / s <= 6) || 600;
+  g.textAlign = "center"; g.textBaseline = "top";
+  for (let s = 0; s <= span + 1e-9; s += step) {
+    const xs = x(tEnd - s);
+    g.beginPath(); g.moveTo(xs, H - B); g.lineTo(xs, H - B + 4); g.stroke();
+    g.fillText(s === 0 ? "now" : `-${s} s`, Math.min(W - R - 12, Math.max(L + 10, xs)), H - B + 5);
+  }
+  g.textAlign = "left"; g.textBaseline = "middle";
+  PLOT_COLOURS.forEach((rgb, j) => {
     g.fillStyle = `rgba(${rgb},0.22)`; g.beginPath();  // the 2-sigma band
-    plotBuf.forEach((p, k) => { const v = y(p[j + 1] + 2 * p[j + 4]); if (k) g.lineTo(x(k), v); else g.moveTo(x(k), v); });
-    for (let k = plotBuf.length - 1; k >= 0; k--) g.lineTo(x(k), y(plotBuf[k][j + 1] - 2 * plotBuf[k][j + 4]));
+    pts.forEach((p, k) => { const v = y(p[j + 1] + 2 * p[j + 4]); if (k) g.lineTo(x(p[0]), v); else g.moveTo(x(p[0]), v); });
+    for (let k = pts.length - 1; k >= 0; k--) g.lineTo(x(pts[k][0]), y(pts[k][j + 1] - 2 * pts[k][j + 4]));
     g.closePath(); g.fill();
     g.strokeStyle = `rgb(${rgb})`; g.lineWidth = 2; g.beginPath();
-    plotBuf.forEach((p, k) => { if (k) g.lineTo(x(k), y(p[j + 1])); else g.moveTo(x(k), y(p[j + 1])); });
+    pts.forEach((p, k) => { if (k) g.lineTo(x(p[0]), y(p[j + 1])); else g.moveTo(x(p[0]), y(p[j + 1])); });
     g.stroke();
   });
-  g.fillStyle = "#9aa1ad"; g.font = "11px sans-serif"; g.fillText(`${$("plot-source").value}: fx fy fz [N] ± 2σ, ${hi.toFixed(2)} .. ${lo.toFixed(2)}`, 6, 12);
+  if (note) { g.fillStyle = "#f5a524"; g.fillText(note.length > 70 ? note.slice(0, 69) + "…" : note, L + 4, T + 8); }
 }
 $("plot-source").addEventListener("change", drawPlot);
+// What the page says of the fused force: a number only where the band is narrower than the
+// force (the stream's verdict, model.fusion.force_verdict); else "no force information", and
+// the vision estimate it rests on when there is a recent one.
+function forceNote(m) {
+  const f = m.fused, n = Math.hypot(...f.force_n);
+  const used = m.sources.length ? m.sources.join(" + ") : "no new measurement";
+  const age = m.vision_age_s !== null ? `, vision ${m.vision_age_s.toFixed(1)} s old` : "";
+  if (m.information.force) return `fused |F| ${n.toFixed(3)} N, (${pm(f.force_n, f.sd_n, 1, 3)}) N (${used}${age})`;
+  const v = m.vision;
+  const vis = v && v.accepted && v.age_s < 5 ? `; vision estimate (${pm(v.force_n, v.sd_n, 1, 3)}) N, ${v.age_s.toFixed(1)} s old` : "";
+  return "no force information" + vis;
+}
 function connectForceStream() {  // vision, currents and their fusion (the haptic master's stream, decimated)
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   // the token, when one is needed, travels in the page's cookie (never in a URL)
@@ -339,15 +390,19 @@ function connectForceStream() {  // vision, currents and their fusion (the hapti
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
     const t = m.wall_time || Date.now() / 1000;
-    for (const src of ["fused", "currents"]) {
-      const b = m[src];
-      if (!b) continue;
-      streamBuf[src].push([t, ...b.force_n, ...b.sd_n]);
-      if (streamBuf[src].length > 300) streamBuf[src].shift();
-    }
-    const used = m.sources.length ? m.sources.join(" + ") : "held";
-    $("fusion-note").textContent = `fused |F| ${Math.hypot(...m.fused.force_n).toFixed(3)} N (${used}` +
-      (m.vision_age_s !== null ? `, vision ${m.vision_age_s.toFixed(1)} s old)` : ")");
+    streamBuf.fused.push([t, ...m.fused.force_n, ...m.fused.sd_n]);
+    streamNote.fused = m.information.force ? "" : "no force information";
+    const cur = m.currents;
+    if (cur && cur.informative) { streamBuf.currents.push([t, ...cur.force_n, ...cur.sd_n]); streamNote.currents = ""; }
+    else streamNote.currents = "no force information: " + (cur ? cur.reason : "the model has no equilibrium here");
+    for (const src of ["fused", "currents"]) if (streamBuf[src].length > 300) streamBuf[src].shift();
+    setText($("fusion-note"), forceNote(m));
+    setProp($("fusion-note"), "title", m.information.reason);
+    $("fusion-note").classList.toggle("no-info", !m.information.force);
+    const sm = m.servo_model;
+    setText($("servo-note"), sm.calibrated ? `servo model calibrated (${sm.source})` :
+      "servo model uncalibrated (datasheet constants): the currents are not used; run trirod calibrate servos");
+    setProp($("servo-note"), "className", "muted " + (sm.calibrated ? "" : "warn-text"));
     if ($("plot-source").value !== "vision") drawPlot();
   };
   ws.onclose = () => setTimeout(connectForceStream, 2000);
