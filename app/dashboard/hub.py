@@ -41,8 +41,31 @@ class Snapshot:
 
     @cached_property
     def json_bytes(self) -> bytes:
-        """The public state as JSON, encoded once (many readers share it)."""
+        """The public state as JSON, encoded once (many readers share it); its
+        ``joints.read_age_s`` is as of the snapshot (see :meth:`json_at`)."""
         return self.public.model_dump_json().encode()
+
+    @cached_property
+    def _age_split(self) -> tuple[bytes, bytes] | None:
+        raw = self.json_bytes
+        key = b'"read_age_s":'
+        i = raw.find(key)
+        if i < 0:
+            return None
+        j = i + len(key)
+        k = j
+        while k < len(raw) and raw[k:k + 1] not in (b",", b"}"):
+            k += 1
+        return raw[:j], raw[k:]
+
+    def json_at(self, read_age_s: float) -> bytes:
+        """:attr:`json_bytes` with ``joints.read_age_s`` set to ``read_age_s`` [s]: a snapshot
+        lasts as long as nothing changes (a robot at rest), the servos are read all the while,
+        and the age is the reading's at the moment of sending."""
+        split = self._age_split
+        if split is None:
+            return self.json_bytes
+        return split[0] + repr(round(max(0.0, float(read_age_s)), 4)).encode() + split[1]
 
 
 class Hub:
@@ -57,6 +80,7 @@ class Hub:
         self._camera_count = int(camera_count)
         self._cameras_unavailable = cameras_unavailable
         self._closed = False
+        self._reading_monotonic = time.monotonic()
 
     # ---------------------------------------------------------------- writers
     def publish(self, part: SetupPart | MotionPart | FramesPart | RunsPart | FusionPart) -> None:
@@ -67,6 +91,21 @@ class Hub:
             self._seq += 1
             self._snapshot = None
             self._cond.notify_all()
+
+    def note_reading(self, monotonic: float) -> None:
+        """The servos answered with a reading taken at ``monotonic`` (``time.monotonic()``):
+        its age is the state's ``read_age_s`` (the motion service calls this every good read;
+        no new snapshot, as a reading at rest changes nothing else)."""
+        self._reading_monotonic = float(monotonic)
+
+    def read_age_s(self) -> float:
+        """Age of the latest good servo reading [s] (it grows through a bus outage)."""
+        return max(0.0, time.monotonic() - self._reading_monotonic)
+
+    def state_json(self) -> tuple[Snapshot, bytes]:
+        """The latest snapshot and its JSON with the servo reading's age as of now."""
+        snap = self.snapshot()
+        return snap, snap.json_at(self.read_age_s())
 
     def set_cameras_unavailable(self, reason: str | None) -> None:
         with self._cond:

@@ -481,6 +481,7 @@ class MotionService:
         self._fault = ""
         self._read_failed = False
         self._reading = reading
+        self.hub.note_reading(reading.timestamp)
 
     # ------------------------------------------------------------------ the model and the part
     def _model_at(self, q: np.ndarray, *, moving: bool, prev: ModelView | None) -> ModelView:

@@ -460,6 +460,15 @@ def test_a_preview_the_client_has_is_not_sent_again(home):
     assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == r.headers["etag"]
 
 
+def test_read_age_is_the_age_of_the_servo_reading_at_rest(home):
+    time.sleep(1.5)  # at rest: no new state is published, the servos are read all the while
+    ages = [home.get("/api/state").json()["joints"]["read_age_s"] for _ in range(3)]
+    assert max(ages) < 0.25, ages
+    with home.stream("GET", "/api/state/stream?limit=1") as r:
+        line = next(x for x in r.iter_lines() if x.startswith("data:"))
+    assert json.loads(line[5:])["joints"]["read_age_s"] < 0.25
+
+
 def test_the_force_stream_sends_the_fused_force_at_the_control_rate(home):
 
     with home.websocket_connect("/api/force/ws") as ws:

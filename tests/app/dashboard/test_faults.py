@@ -92,6 +92,7 @@ def test_a_lost_servo_port_is_a_latched_stop_with_stale_joints_little_log_and_re
     r = serve("POST", "/api/stop/release")
     assert r.status_code == 409 and "cannot release" in r.json()["detail"]
     time.sleep(3.0)  # 300 control periods with no bus
+    assert serve.state()["joints"]["read_age_s"] > 3.0  # the age of the last good reading, growing
     grown = serve.log.read_text().splitlines()[lines_before:]
     assert len(grown) <= 12, grown  # one line per change of state, no traceback per period
     assert not any("Traceback" in line for line in grown)

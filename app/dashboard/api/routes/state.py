@@ -23,7 +23,7 @@ async def get_state(hub: HubDep) -> Response:
     """Commanded, setpoint and present joints, the platform pose, the model's stress and safety,
     the latest estimates (stale once the robot moved), the unloaded reference, the active run,
     faults and the stop. The body is the :class:`StatePublic` of the latest snapshot, encoded once."""
-    return Response(hub.snapshot().json_bytes, media_type="application/json")
+    return Response(hub.state_json()[1], media_type="application/json")
 
 
 @router.get(
@@ -63,7 +63,7 @@ async def stream_state(
             new = snap.seq > last_seq
             if new or not on_change or now - last_sent >= 1.0:
                 last_seq, last_sent = max(last_seq, snap.seq), now
-                yield b"id: %d\nevent: state\ndata: %s\n\n" % (snap.seq, snap.json_bytes)
+                yield b"id: %d\nevent: state\ndata: %s\n\n" % (snap.seq, snap.json_at(hub.read_age_s()))
                 sent += 1
                 if limit is not None and sent >= limit:
                     return
@@ -93,7 +93,7 @@ async def state_websocket(ws: WebSocket, rate_hz: float = RATE, on_change: bool 
             now = loop.time()
             if not on_change or snap.seq != last_seq or now - last_sent >= 1.0:
                 last_seq, last_sent = snap.seq, now
-                await ws.send_text(snap.json_bytes.decode())
+                await ws.send_text(snap.json_at(hub.read_age_s()).decode())
             next_t = max(next_t + period, loop.time())
             await asyncio.sleep(next_t - loop.time())
     except (WebSocketDisconnect, RuntimeError):
