@@ -93,6 +93,7 @@ class RunService:
         self._shutdown = threading.Event()
         self._thread: threading.Thread | None = None
         self._pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="trirod-capture")
+        self._keeper = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="trirod-keep-reference")
         self._part = RunsPart(0, None, None, None, None, None, (), "", 0.0, estimators_unavailable)
         self._history: deque = deque(maxlen=FORCE_HISTORY)
         self._last_progress = 0.0
@@ -116,6 +117,7 @@ class RunService:
         if self._thread is not None:
             self._thread.join(10.0)
         self._pool.shutdown(wait=False, cancel_futures=True)
+        self._keeper.shutdown(wait=True)  # a reference being written to the store is written whole
         self.store.mark_interrupted()
 
     # ------------------------------------------------------------------ commands (any thread)
@@ -205,6 +207,7 @@ class RunService:
         except (ImportError, ValueError):
             pass
         self._warm_up()
+        self._restore_reference()
         while not self._shutdown.is_set():
             run_id = self._jobs.get()
             if run_id is None:
@@ -330,7 +333,7 @@ class RunService:
                                  result.message if result.message not in ("", "ok") else "the estimator did not converge")
             self._save(job, status="done" if ok else "failed", phase="finished", timings=RunTimings(**timings),
                        finished_at=time.time(), message=why)
-            self._after(job, outcome)
+            self._after(job, outcome, capture)
         finally:
             if pending is not None:
                 pending.cancel()
@@ -482,7 +485,7 @@ class RunService:
         if not job.run.options.track:  # a tracking run's next capture is the next preview (with this estimate)
             self.previews.refresh()
 
-    def _after(self, job: _Job, outcome: estimators.EstimateOutcome | None) -> None:
+    def _after(self, job: _Job, outcome: estimators.EstimateOutcome | None, capture: Capture | None = None) -> None:
         """A finished run's consequences: a joints run asked for may become the reference."""
         run = job.run
         if run.kind != "joints" or not run.options.set_reference or run.status != "done" or outcome is None:
@@ -505,6 +508,8 @@ class RunService:
         self._publish(reference=ref)
         if warning:
             self._save(job, message=f"reference set, but: {warning}")
+        if capture is not None:  # kept for a restart, off this thread (compressing its frames takes a while)
+            self._keeper.submit(self._keep_reference, ref, run.method, capture, setup_fingerprint(self.hub.setup))
         setup = self.hub.setup
         if self._warm and isinstance(model_est, JointEstimate):  # the first tared force then costs what the next ones do
             try:
@@ -513,6 +518,72 @@ class RunService:
             except TriRodError as exc:
                 log.info("warming the reference %s failed (%s): its first tared force pays for it", run.id, exc)
 
+
+    # ------------------------------------------------------------------ the reference, kept
+    def _keep_reference(self, ref: Reference, method: str, capture: Capture, fingerprint: str) -> None:
+        """The reference and its frames into the run store: a restarted server takes it up."""
+        record = {"run_id": ref.run_id, "captured_at": ref.captured_at, "q_rad": vec(ref.q),
+                  "q_at_capture_rad": vec(ref.q_at_capture), "load_warning": ref.load_warning, "method": method,
+                  "setup": fingerprint}
+        try:
+            self.store.put_reference(record, capture.images)
+        except Exception as exc:  # noqa: BLE001 - the reference works without being kept
+            log.warning("the unloaded reference %s is not kept for a restart: %s", ref.run_id, exc)
+
+    def _restore_reference(self) -> None:
+        """The kept reference, estimated again from its frames (the tare needs the estimator's
+        own state, which is not stored), when the setup is the one it was taken with."""
+        if self.estimators_unavailable:
+            return
+        kept = self.store.reference()
+        if kept is None:
+            return
+        record, frames = kept
+        setup = self.hub.setup
+        if record.get("setup") != setup_fingerprint(setup):
+            self._publish(message=f"the unloaded reference {record.get('run_id')} was taken with another robot "
+                                  "model or camera calibration: set a new one")
+            return
+        try:
+            est = estimation_joints(frames, setup, record)
+        except (TriRodError, ValueError) as exc:
+            log.warning("the kept unloaded reference %s could not be estimated again: %s", record.get("run_id"), exc)
+            return
+        if not (est.converged and est.reliable):
+            log.warning("the kept unloaded reference %s is unreliable now (%s)", record.get("run_id"), est.message)
+            return
+        ref = Reference(str(record["run_id"]), float(record["captured_at"]), ro(est.q),
+                        ro(record["q_at_capture_rad"]), str(record.get("load_warning", "")), est, setup.version)
+        self._publish(reference=ref, message=f"unloaded reference {ref.run_id} taken up again (kept in the run store)")
+        if self._warm:
+            try:
+                warm_reference(est, setup.cameras, setup.config,
+                               options=estimators.EstimateRequest.options_for(est.method, setup.model_uncertainty))
+            except TriRodError as exc:
+                log.info("warming the kept reference failed (%s)", exc)
+
+
+def setup_fingerprint(setup) -> str:
+    """What a reference depends on: the robot model and the cameras in use (a hash)."""
+    import hashlib
+    import json
+
+    from model.imaging.camera import camera_to_dict
+    from model.mechanics.config import to_dict
+
+    blob = json.dumps({"config": to_dict(setup.config), "cameras": [camera_to_dict(c) for c in setup.cameras]},
+                      sort_keys=True, default=float)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def estimation_joints(frames, setup, record) -> JointEstimate:
+    """The reference's joints estimate from its kept frames (as the run that set it made it)."""
+    from model.estimation import estimate_joints
+
+    return estimate_joints(list(frames), setup.cameras, setup.config, q0=np.asarray(record["q_at_capture_rad"]),
+                           method=str(record["method"]),
+                           options=estimators.EstimateRequest.options_for(str(record["method"]),
+                                                                          setup.model_uncertainty))
 
 
 def _finished_message(run: Run) -> str:

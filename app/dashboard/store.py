@@ -1,5 +1,8 @@
 """Estimation runs in SQLite (WAL): they survive a restart; a run cut short is marked so.
 
+The unloaded reference of tared forces lives in the same file (one row: its run, joints,
+the setup it was taken with, and its frames): a restarted server takes it up again.
+
 Each row holds one :class:`app.contracts.runs.Run` as its JSON (the contract the API
 sends), beside the columns queries need. The store knows nothing of HTTP or threads beyond
 its own lock: every method is one short transaction on one connection.
@@ -7,11 +10,16 @@ its own lock: every method is one short transaction on one connection.
 
 from __future__ import annotations
 
+import io
+import json
 import sqlite3
 import threading
 import time
 import uuid
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from pydantic import ValidationError
 
@@ -28,6 +36,11 @@ CREATE TABLE IF NOT EXISTS estimation_runs (
     record      TEXT NOT NULL
 );
 CREATE INDEX IF NOT EXISTS estimation_runs_created ON estimation_runs (created_at);
+CREATE TABLE IF NOT EXISTS unloaded_reference (
+    slot        INTEGER PRIMARY KEY CHECK (slot = 1),
+    record      TEXT NOT NULL,
+    frames      BLOB NOT NULL
+);
 """
 
 
@@ -92,6 +105,32 @@ class RunStore:
                                             "finished_at": now}))
             n += 1
         return n
+
+    def put_reference(self, record: dict[str, Any], frames: list[np.ndarray] | tuple[np.ndarray, ...]) -> None:
+        """Keep the unloaded reference: ``record`` (JSON-ready) and its frames (8-bit images)."""
+        buf = io.BytesIO()
+        np.savez_compressed(buf, *[np.asarray(f, dtype=np.uint8) for f in frames])
+        with self._lock:
+            self._db.execute("INSERT INTO unloaded_reference (slot, record, frames) VALUES (1,?,?) "
+                             "ON CONFLICT(slot) DO UPDATE SET record=excluded.record, frames=excluded.frames",
+                             (json.dumps(record), buf.getvalue()))
+
+    def clear_reference(self) -> None:
+        with self._lock:
+            self._db.execute("DELETE FROM unloaded_reference")
+
+    def reference(self) -> tuple[dict[str, Any], list[np.ndarray]] | None:
+        """The kept unloaded reference (record, frames), or None (none kept, or unreadable)."""
+        with self._lock:
+            row = self._db.execute("SELECT record, frames FROM unloaded_reference WHERE slot=1").fetchone()
+        if row is None:
+            return None
+        try:
+            with np.load(io.BytesIO(row[1])) as z:
+                frames = [z[f"arr_{i}"] for i in range(len(z.files))]
+            return json.loads(row[0]), frames
+        except (ValueError, OSError, KeyError):  # a row another version wrote: no reference
+            return None
 
     # --- reads -----------------------------------------------------------------------
     def get(self, run_id: str) -> Run | None:
