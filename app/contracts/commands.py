@@ -182,6 +182,8 @@ class ErrorPublic(Public):
 
     detail: str
     errors: list[FieldError] = Field(default_factory=list)
+    nearest_m: Vec3 | None = Field(None, description="a point the sphere cannot reach (PUT /api/platform): the "
+                                                     "nearest it can, world frame [m]; send it to go there")
 
 
 Coordinate = Annotated[float, Field(ge=-0.5, le=0.5, allow_inf_nan=False)]

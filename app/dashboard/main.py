@@ -196,14 +196,19 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        extra = {}
+        if isinstance(exc.detail, dict) and isinstance(exc.detail.get("detail"), str):  # a refusal naming a point
+            extra = {"nearest_m": exc.detail["nearest_m"]} if "nearest_m" in exc.detail else {}
+            detail = exc.detail["detail"]
+        else:
+            detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         headers = dict(exc.headers or {})
         if exc.status_code == 400:  # a body FastAPI could not parse (not JSON, not UTF-8): invalid input
             return JSONResponse({"detail": f"the request body is not valid JSON ({detail})", "errors": []},
                                 status_code=422)
         if exc.status_code == 405:  # every method of the path (Starlette names the first route's only)
             headers["Allow"] = ", ".join(_allowed_methods(request))
-        return JSONResponse({"detail": detail, "errors": []}, status_code=exc.status_code, headers=headers)
+        return JSONResponse({"detail": detail, "errors": [], **extra}, status_code=exc.status_code, headers=headers)
 
 
 def _publish_what_is_enforced(app: FastAPI, settings: Settings) -> None:

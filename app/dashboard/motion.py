@@ -61,10 +61,12 @@ BAND_REFRESH = math.radians(0.5)
 class Refused(Exception):
     """A command the service would not carry out; ``kind`` maps to an HTTP status class."""
 
-    def __init__(self, reason: str, *, kind: str = "conflict") -> None:
+    def __init__(self, reason: str, *, kind: str = "conflict", nearest_m=None) -> None:
         super().__init__(reason)
         self.reason = reason
         self.kind = kind  # 'invalid' (bad input), 'conflict' (refused in this state), 'unavailable'
+        self.nearest_m = None if nearest_m is None else [float(v) for v in nearest_m]
+        """A point out of reach: the nearest the sphere can reach [m] (the error body's ``nearest_m``)."""
 
 
 @dataclass
@@ -334,7 +336,8 @@ class MotionService:
     def _why_not_moving(self) -> str:
         """Why no motion can be accepted now ('' when it can)."""
         if self._stopped:
-            return f"the robot is stopped ({self._stop_reason}); POST /api/stop/release first"
+            return (f"the robot is stopped ({self._stop_reason}): release the stop first "
+                    "(the Release stop button; POST /api/stop/release)")
         if not self._connected:
             return f"the servo bus does not answer ({self._fault})"
         return ""

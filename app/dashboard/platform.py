@@ -38,10 +38,22 @@ def plan_platform_move(config: RobotConfig, q_present: np.ndarray, target: np.nd
     if line:
         path = plan_line(config, start, target, force, max_step=LINE_STEP_M)
         if not path.ok:
+            ik = solve_ik(config, target, force, initial=start)
+            if not ik.reachable:  # the target itself is out of reach: name the nearest point
+                raise _out_of_reach(ik, f"the straight line to the target is refused: {path.message}")
             raise Refused(f"the straight line to the target is refused: {path.message}")
         final = path.final
         return PlatformPlan(np.asarray(path.q), np.asarray(final.platform_position))
     result = solve_ik(config, target, force, initial=start)
     if not result.reachable:
-        raise Refused(result.message)
+        raise _out_of_reach(result, result.message)
     return PlatformPlan(np.asarray(result.q)[None, :], np.asarray(result.platform_position))
+
+
+def _out_of_reach(ik, reason: str) -> Refused:
+    """A refusal naming the nearest point the sphere can reach (when the solver found one)."""
+    p = np.asarray(ik.platform_position, dtype=float)
+    if ik.success and p.shape == (3,) and np.all(np.isfinite(p)):
+        mm = ", ".join(f"{1e3 * v:.1f}" for v in p)
+        return Refused(f"{reason}; the nearest point the sphere can reach is ({mm}) mm", nearest_m=p)
+    return Refused(reason)

@@ -138,6 +138,10 @@ class RunService:
         with self._lock:
             if sum(1 for j in self._live.values() if j.run.status == "queued") >= MAX_QUEUED:
                 raise Refused(f"{MAX_QUEUED} runs are already waiting; cancel one or wait", kind="busy")
+            tracking = next((j.run for j in self._live.values() if j.run.options.track and not j.cancel.is_set()), None)
+            if body.options.track and tracking is not None:  # it would wait behind an endless run, and start on Cancel
+                raise Refused(f"a tracking run ({tracking.kind}, {tracking.id}) is already {tracking.status}: "
+                              "cancel it first")
             run = Run(id=self.store.new_id(), kind=body.kind, method=body.method or self.methods(body.kind)[0],
                       options=body.options, status="queued", created_at=time.time())
             self.store.put(run)

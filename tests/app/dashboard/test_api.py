@@ -319,11 +319,16 @@ def test_a_tracking_run_starts_each_frame_from_the_servos_and_can_be_cancelled(h
              what="three tracked estimates")
     est = home.get("/api/state").json()["estimates"]["joints"]
     assert est["reliable"] and est["tracking"] == "measured", est  # the servos' joints at the capture, and the offset
+    # a second tracking run (a second tap) would wait behind the endless one and start on Cancel: refused
+    second = home.post("/api/estimations", json={"kind": "force", "options": {"track": True, "tare": False}})
+    assert second.status_code == 409 and "cancel it first" in second.json()["detail"], second.text
     r = home.delete(f"/api/estimations/{run_id}")
     assert r.status_code == 200
     run = wait_run(home, run_id, 60)
     assert run["status"] == "cancelled" and run["message"] == "cancelled" and run["result"] is not None
     assert home.delete(f"/api/estimations/{run_id}").status_code == 409
+    time.sleep(0.5)
+    assert home.get("/api/state").json()["active_run"] is None  # nothing started after the cancel
 
 
 def test_a_tared_force_tracking_run_refines_frame_by_frame(home):
@@ -419,7 +424,11 @@ def test_a_point_out_of_reach_is_refused_with_the_nearest_safe_point(home):
     assert r.status_code == 409 and "nearest" in r.json()["detail"], r.text
     r = home.put("/api/platform", json={"target_m": [0.0, 0.0, 0.200]})
     assert r.status_code == 409 and "refused" in r.json()["detail"]
+    nearest = r.json()["nearest_m"]  # the point offered, in the error body
+    assert nearest[2] == pytest.approx(0.16168, abs=1e-4) and abs(nearest[0]) < 1e-6
     assert home.get("/api/state").json()["joints"]["commanded_deg"] == pytest.approx([0, 0, 0], abs=1e-6)
+    r = home.put("/api/platform", json={"target_m": nearest})  # one request to go there
+    assert r.status_code == 200, r.text
     for bad in ({"target_m": [0, 0]}, {"target_m": ["0", 0, 0.1]}, {"target_m": [0, 0, 0.1], "path": "curve"},
                 {"target_m": [0, 0, 0.1], "force_n": [0, 0, -5]}):
         assert home.put("/api/platform", json=bad).status_code == 422, bad

@@ -19,7 +19,11 @@ _STATUS = {"invalid": 422, "conflict": 409, "unavailable": 503, "busy": 429}
 
 
 def refused_to_http(exc: Refused) -> HTTPException:
-    return HTTPException(status_code=_STATUS.get(exc.kind, 409), detail=exc.reason)
+    """The HTTP answer of a refusal (with ``nearest_m`` in the error body when it names a point)."""
+    code = _STATUS.get(exc.kind, 409)
+    if exc.nearest_m is not None:
+        return HTTPException(status_code=code, detail={"detail": exc.reason, "nearest_m": exc.nearest_m})
+    return HTTPException(status_code=code, detail=exc.reason)
 
 
 async def await_service(fut: cf.Future) -> Any:
