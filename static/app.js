@@ -19,7 +19,11 @@ async function api(method, path, body) {
   const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
   let data = null;
   try { data = await r.json(); } catch (e) { data = null; }
-  if (!r.ok) throw new Error(data && typeof data.detail === "string" ? data.detail : r.statusText);
+  if (!r.ok) {
+    const err = new Error(data && typeof data.detail === "string" ? data.detail : r.statusText);
+    err.status = r.status; err.body = data;  // e.g. nearest_m of a point out of reach
+    throw err;
+  }
   return data;
 }
 
@@ -60,6 +64,7 @@ class JointControl {
     this.slider.addEventListener("keydown", (e) => this.key(e));
     this.box.addEventListener("input", () => { this.touched = Date.now(); });
     this.box.addEventListener("change", () => {
+      if (isStopped()) { jointMessage(STOPPED_TEXT); this.follow(true); return; }
       const v = parseFloat(this.box.value);
       if (!Number.isFinite(v)) { jointMessage("enter a number"); this.follow(true); return; }
       this.set(v); commandJoint(this.i, v);
@@ -75,6 +80,7 @@ class JointControl {
   }
   down(e) {
     if (e.button !== undefined && e.button > 0) return;
+    if (isStopped()) { jointMessage(STOPPED_TEXT); return; }  // stopped: no drag, no request
     this.drag = { id: e.pointerId, x0: e.clientX, y0: e.clientY, v0: this.value, decided: e.pointerType === "mouse" };
     this.slider.setPointerCapture(e.pointerId);
     this.touched = Date.now();
@@ -101,6 +107,7 @@ class JointControl {
     const step = { ArrowRight: 0.1, ArrowUp: 0.1, ArrowLeft: -0.1, ArrowDown: -0.1, PageUp: 1, PageDown: -1 }[e.key];
     if (step === undefined) return;
     e.preventDefault();
+    if (isStopped()) { jointMessage(STOPPED_TEXT); return; }
     this.set(Math.round((this.value + step) * 10) / 10);
     this.touched = Date.now();
     commandJoint(this.i, this.value);
@@ -126,12 +133,17 @@ for (let i = 0; i < 3; i++) {
   joints.push(new JointControl(i, row));
 }
 function jointMessage(text) { setText($("joint-msg"), text); }
+const STOPPED_TEXT = "stopped: press Release stop (top right) to move the robot again";
+function isStopped() { return !!state && state.mode === "stopped"; }
+// The target and load boxes hold only what a person typed (emptied once it is sent); their
+// placeholders show the state as it is now, not what it was when the page loaded.
 
 // One command in flight; the latest wish waits. A command moves one joint from the goal the
 // robot has accepted (not from what the other controls show), so a refused value is never sent again.
 let inflight = false, wanted = null;
 function commandJoint(i, v) {
   if (!state) return;
+  if (isStopped()) { jointMessage(STOPPED_TEXT); return; }
   const base = wanted ? wanted.q : state.joints.commanded_deg.slice();
   base[i] = v;
   wanted = { q: base, i };
@@ -147,12 +159,22 @@ function flush() {
 }
 
 // ---------------------------------------------------------------- the sphere (inverse kinematics)
+function platformMessage(text, nearest_m) {  // a refusal that names a reachable point offers it, one tap to go
+  $("platform-msg").textContent = text;
+  const b = $("btn-nearest");
+  b.hidden = !nearest_m;
+  if (nearest_m) {
+    b.textContent = `Go to the nearest point (${fmt(nearest_m, 1000, 1)}) mm`;
+    b.onclick = () => { b.hidden = true; movePlatform(nearest_m.map((v) => v * 1000)); };
+  }
+}
 function movePlatform(target_mm) {
+  if (isStopped()) { platformMessage(STOPPED_TEXT); return; }
   const target_m = target_mm.map((v) => v / 1000);
-  $("platform-msg").textContent = "planning ...";
+  platformMessage("planning ...");
   api("PUT", "/api/platform", { target_m, path: "line" })
-    .then((r) => { $("platform-msg").textContent = `moving to (${fmt(r.target_m, 1000, 1)}) mm, ${r.waypoints} checked steps`; })
-    .catch((e) => { $("platform-msg").textContent = "refused: " + e.message; });
+    .then((r) => { platformMessage(`moving to (${fmt(r.target_m, 1000, 1)}) mm, ${r.waypoints} checked steps`); })
+    .catch((e) => { platformMessage("refused: " + e.message, e.body && e.body.nearest_m); });
 }
 for (const b of document.querySelectorAll(".jog button")) {
   b.addEventListener("click", () => {
@@ -166,8 +188,11 @@ const CORRECTED_TITLE = "close the loop: the cameras measure the sphere after ea
 const UNREGISTERED_NOTE = ". Camera poses not registered to the robot: the sphere lands 0.2 to 0.4 mm off " +
   "(0.03 mm once the cameras are calibrated with the board on its fixture, in the Calibration card)";
 $("btn-go").addEventListener("click", () => {
-  const p = ["tx", "ty", "tz"].map((id) => parseFloat($(id).value));
-  if (p.some((v) => !Number.isFinite(v))) { $("platform-msg").textContent = "enter x, y and z in mm"; return; }
+  const here = state ? state.platform.position_m.map((v) => v * 1000) : [NaN, NaN, NaN];
+  const p = ["tx", "ty", "tz"].map((id, k) => ($(id).value.trim() === "" ? here[k] : parseFloat($(id).value)));
+  if (p.some((v) => !Number.isFinite(v))) { platformMessage("enter x, y and z in mm"); return; }
+  if (isStopped()) { platformMessage(STOPPED_TEXT); return; }
+  for (const id of ["tx", "ty", "tz"]) $(id).value = "";  // sent: the boxes show the state again
   if (!$("corrected").checked) { movePlatform(p); return; }
   api("POST", "/api/platform/corrected", { target_m: p.map((v) => v / 1000), tolerance_m: 0.0001 })
     .then((r) => {
@@ -176,7 +201,6 @@ $("btn-go").addEventListener("click", () => {
     })
     .catch((e) => { $("platform-msg").textContent = "refused: " + e.message; });
 });
-let targetFilled = false;
 
 // ---------------------------------------------------------------- stop, estimation, load
 $("btn-stop").addEventListener("click", () => api("POST", "/api/stop", { reason: "STOP button (dashboard)" }).catch((e) => alert(e.message)));
@@ -192,8 +216,14 @@ function startRun(kind, extra) {
 $("btn-est-joints").addEventListener("click", () => startRun("joints"));
 $("btn-set-ref").addEventListener("click", () => startRun("joints", { set_reference: true }));
 $("btn-est-force").addEventListener("click", () => startRun("force"));
-$("btn-cancel").addEventListener("click", () => {
-  if (state && state.active_run) api("DELETE", "/api/estimations/" + state.active_run.id).catch((e) => { $("run-msg").textContent = e.message; });
+$("btn-cancel").addEventListener("click", async () => {  // the active run and every queued one: nothing starts after
+  try {
+    const queued = (await api("GET", "/api/estimations?status=queued&limit=50")).data;
+    const ids = [...queued.map((r) => r.id), ...(state && state.active_run ? [state.active_run.id] : [])];
+    await Promise.all(ids.map((id) => api("DELETE", "/api/estimations/" + id).catch(() => null)));
+    $("run-msg").textContent = ids.length ? `cancelled ${ids.length} run${ids.length > 1 ? "s" : ""}` : "nothing to cancel";
+    refreshRuns();
+  } catch (e) { $("run-msg").textContent = e.message; }
 });
 $("token").addEventListener("change", () => {
   setToken($("token").value.trim());
@@ -201,6 +231,8 @@ $("token").addEventListener("change", () => {
 });
 $("btn-sim").addEventListener("click", () => {
   const fz = parseFloat($("sim-fz").value);
+  if (!Number.isFinite(fz)) { $("run-msg").textContent = "enter the simulated load fz in N"; return; }
+  $("sim-fz").value = "";  // sent: the box shows the load in effect (its placeholder)
   api("PUT", "/api/simulation/load", { force_n: [0, 0, fz] })
     .then((r) => { $("run-msg").textContent = `simulated load now (${r.force_n.map((v) => v.toFixed(3)).join(", ")}) N`; })
     .catch((e) => { $("run-msg").textContent = "load refused: " + e.message; });
@@ -246,7 +278,11 @@ function render(s) {
   setText($("q-present"), fmt(s.joints.present_rad, DEG, 1) + " °");
   setProp($("q-stale"), "hidden", !s.joints.stale);
   setText($("s-pos"), fmt(s.platform.position_m, 1000, 2) + " mm");
-  if (!targetFilled) { ["tx", "ty", "tz"].forEach((id, k) => { $(id).value = (s.platform.position_m[k] * 1000).toFixed(1); }); targetFilled = true; }
+  ["tx", "ty", "tz"].forEach((id, k) => setProp($(id), "placeholder", (s.platform.position_m[k] * 1000).toFixed(1)));
+  if (s.simulation) setProp($("sim-fz"), "placeholder", s.simulation.force_n[2].toFixed(3));
+  document.body.classList.toggle("stopped", stopped);
+  for (const el of document.querySelectorAll(".moves")) setProp(el, "disabled", stopped);
+  setText($("stop-note"), stopped ? `${STOPPED_TEXT} (${s.stop.reason})` : "");
   setText($("s-stress"), s.model.max_stress_pa === null ? "model not solved" :
     `${(s.model.max_stress_pa / 1e9).toFixed(2)} / ${(s.model.safe_stress_pa / 1e9).toFixed(2)} GPa` + (s.model.stable === false ? " unstable" : ""));
   for (const j of joints) { j.follow(false); j.showBand(s.joints.safe_band_deg[j.i], s.joints.commanded_deg[j.i]); }
@@ -254,7 +290,11 @@ function render(s) {
   renderRun(s);
   if (s.message && s.message.startsWith("refused")) jointMessage(s.message);
   const noEst = !!s.estimators_unavailable;
-  for (const id of ["btn-est-joints", "btn-set-ref", "btn-est-force"]) setProp($(id), "disabled", noEst || stopped);
+  const tracking = !!(s.active_run && s.active_run.track);  // a run queued behind it would wait for Cancel, then start
+  for (const id of ["btn-est-joints", "btn-set-ref", "btn-est-force"]) {
+    setProp($(id), "disabled", noEst || stopped || tracking);
+    setProp($(id), "title", tracking ? "a tracking run is active: Cancel it first" : stopped ? STOPPED_TEXT : "");
+  }
   setText($("cam-msg"), s.cameras.unavailable || "");
   if (previewWorker && s.cameras.preview_seq !== previewSeq) {  // new previews: the worker fetches them now
     previewSeq = s.cameras.preview_seq;
@@ -336,7 +376,7 @@ function drawPlot() {
   g.fillStyle = "#c9ced6"; g.fillText("± 2σ band [N]", lx + 17, 7);
   const note = src === "vision" ? "" : streamNote[src];
   if (pts.length < 1) {
-    g.fillStyle = "#9aa1ad"; g.fillText(note || "no data yet", L, T + (H - T - B) / 2);
+    g.fillStyle = "#9aa1ad"; wrapText(g, note || "no data yet", 10, T + 14, W - 20, 14, 6);
     return;
   }
   const tEnd = pts[pts.length - 1][0];
@@ -368,7 +408,19 @@ function drawPlot() {
     pts.forEach((p, k) => { if (k) g.lineTo(x(p[0]), y(p[j + 1])); else g.moveTo(x(p[0]), y(p[j + 1])); });
     g.stroke();
   });
-  if (note) { g.fillStyle = "#f5a524"; g.fillText(note.length > 70 ? note.slice(0, 69) + "…" : note, L + 4, T + 8); }
+  if (note) { g.fillStyle = "#f5a524"; wrapText(g, note, L + 4, T + 8, W - L - R - 8, 13, 2); }
+}
+function wrapText(g, text, x, y, maxW, lineH, maxLines) {  // canvas text in lines of maxW px at most
+  const words = text.split(" ");
+  let line = "", n = 0;
+  for (let k = 0; k < words.length; k++) {
+    const next = line ? line + " " + words[k] : words[k];
+    if (g.measureText(next).width > maxW && line) {
+      if (n === maxLines - 1) { g.fillText(line + " …", x, y + n * lineH); return; }
+      g.fillText(line, x, y + n * lineH); n++; line = words[k];
+    } else line = next;
+  }
+  if (line) g.fillText(line, x, y + n * lineH);
 }
 $("plot-source").addEventListener("change", drawPlot);
 // What the page says of the fused force: a number only where the band is narrower than the
@@ -480,6 +532,6 @@ async function main() {
   try { startCameras(await api("GET", "/api/cameras")); } catch (e) { $("cam-msg").textContent = e.message; }
   refreshRuns();
   const sim = await api("GET", "/api/simulation");
-  if (sim.simulated) { $("sim-row").hidden = false; $("sim-fz").value = sim.force_n[2].toFixed(3); }
+  if (sim.simulated) $("sim-row").hidden = false;  // its value follows the state (render)
 }
 main().catch((e) => { $("pill-mode").textContent = "error: " + e.message; $("pill-mode").className = "pill bad"; });

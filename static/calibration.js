@@ -159,12 +159,38 @@
     try { renderRun(await fn()); } catch (e) { $("mcal-msg").textContent = e.message; }
     refresh();
   }
-  $("mcal-start").addEventListener("click", () => runAct(() => {
-    const mass_g = parseFloat($("mcal-mass").value);
-    const body = { hang: $("mcal-ask").checked ? "ask" : "auto" };
-    if (Number.isFinite(mass_g)) body.mass_g = mass_g;
-    return request("POST", "/api/calibration/model", body);
-  }));
+  // The run moves the robot: its poses are shown first, and it starts only on confirmation.
+  let plan = null;
+  function showPlan(p) {
+    plan = p;
+    const list = $("mcal-plan");
+    list.hidden = !p;
+    $("mcal-confirm").hidden = $("mcal-back").hidden = !p;
+    $("mcal-start").hidden = !!p;
+    if (!p) { list.replaceChildren(); return; }
+    const mass = parseFloat($("mcal-mass").value);
+    const g = Number.isFinite(mass) ? mass : p.mass_g;
+    const deg = (q) => q.map((v) => (v * DEG).toFixed(1)).join(", ");
+    const items = p.poses.map((pose, k) => el("li", { textContent:
+      `pose ${k + 1}: (${deg(pose.q_rad)})°, unloaded` + (pose.load ? `, then with ${g} g hung` : "") }));
+    if (p.held_out_rad) items.push(el("li", { textContent: `held out: (${deg(p.held_out_rad)})°, the joints error measured before and after` }));
+    list.replaceChildren(...items);
+    $("mcal-msg").textContent = `the robot will move through these ${items.length} poses (each move checked); confirm to start`;
+  }
+  $("mcal-start").addEventListener("click", async () => {
+    try { showPlan(await request("GET", "/api/calibration/model/plan")); } catch (e) { $("mcal-msg").textContent = e.message; }
+  });
+  $("mcal-back").addEventListener("click", () => { showPlan(null); $("mcal-msg").textContent = ""; });
+  $("mcal-confirm").addEventListener("click", () => {
+    const p = plan;
+    showPlan(null);
+    runAct(() => {
+      const mass_g = parseFloat($("mcal-mass").value);
+      const body = { poses: p.poses, held_out_rad: p.held_out_rad, hang: $("mcal-ask").checked ? "ask" : "auto" };
+      if (Number.isFinite(mass_g)) body.mass_g = mass_g;
+      return request("POST", "/api/calibration/model", body);
+    });
+  });
   $("mcal-hung").addEventListener("click", () => runAct(() => request("POST", "/api/calibration/model/mass",
     { action: "hung", mass_g: parseFloat($("mcal-mass").value) })));
   $("mcal-removed").addEventListener("click", () => runAct(() => request("POST", "/api/calibration/model/mass", { action: "removed" })));

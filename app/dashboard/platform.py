@@ -54,6 +54,8 @@ def _out_of_reach(ik, reason: str) -> Refused:
     """A refusal naming the nearest point the sphere can reach (when the solver found one)."""
     p = np.asarray(ik.platform_position, dtype=float)
     if ik.success and p.shape == (3,) and np.all(np.isfinite(p)):
-        mm = ", ".join(f"{1e3 * v:.1f}" for v in p)
-        return Refused(f"{reason}; the nearest point the sphere can reach is ({mm}) mm", nearest_m=p)
+        mm = ", ".join(f"{(1e3 * v if abs(v) >= 5e-5 else 0.0):.1f}" for v in p)  # no "-0.0"
+        where = ik.message.split(":")[0]  # 'the target is outside the workspace of the joint box' or the safe region
+        return Refused(f"{where} (out of reach by {1e3 * ik.position_error:.1f} mm); the nearest point the sphere can "
+                       f"reach is ({mm}) mm", nearest_m=p)
     return Refused(reason)

@@ -275,6 +275,132 @@ def test_tare_uncertainty_stale_marks_and_reload(context, live):
     page.close()
 
 
+# --- issue 23: the page's frictions --------------------------------------------------------------
+CARDS = ("#view", "#card-joints", "#card-state", "#card-runs", "#card-cameras", "#card-calibration")
+
+
+@pytest.mark.parametrize("viewport", list(VIEWPORTS))
+def test_no_card_lies_over_another_and_the_force_plot_has_a_legend_and_a_time_axis(context, live, viewport):
+    _home(live)
+    page = _open(context, live, viewport, scene=False)
+    boxes = {sel: page.locator(sel).bounding_box() for sel in CARDS}
+    for i, a in enumerate(CARDS):
+        for b in CARDS[i + 1:]:
+            assert not _overlaps(boxes[a], boxes[b]), (viewport, a, b, boxes[a], boxes[b])
+    plot = page.locator("#force-plot").bounding_box()
+    state = boxes["#card-state"]
+    assert state["y"] <= plot["y"] and plot["y"] + plot["height"] <= state["y"] + state["height"] + 0.5
+    page.select_option("#plot-source", "fused")
+    page.wait_for_timeout(1500)  # the fused stream, 10 messages a second
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(page.locator("#force-plot").screenshot(), np.uint8), cv2.IMREAD_COLOR)
+    h = img.shape[0]
+    top, bottom = img[: int(0.12 * h)], img[int(0.86 * h):]
+    for bgr in ((77, 72, 229), (108, 164, 48), (253, 139, 61)):  # the legend's fx, fy, fz swatches
+        assert (np.abs(top.astype(int) - bgr).sum(axis=2) < 40).sum() > 10, bgr
+    assert (bottom.max(axis=2) > 120).sum() > 30  # the time axis' labels
+    page.close()
+
+
+def test_while_stopped_the_controls_are_inactive_and_a_drag_sends_nothing(context, live):
+    _home(live)
+    page = _open(context, live, "landscape", scene=False)
+    assert _api(live, "POST", "/api/stop", {"reason": "test"}).status_code == 200
+    wait_for(lambda: page.locator("#pill-mode").inner_text() == "STOPPED", 10, what="the stop shown")
+    sent = []
+    page.on("request", lambda r: sent.append(r.url) if "/api/joints" in r.url or "/api/platform" in r.url else None)
+    thumb = page.locator("#q0 .thumb").bounding_box()
+    track = page.locator("#q0").bounding_box()
+    x, y = _centre(thumb)
+    _gesture(page, x, y, x + 0.3 * track["width"], y + 2, steps=12)  # a drag that sent 11 refused requests
+    page.wait_for_timeout(500)
+    assert sent == []
+    assert "Release stop" in page.locator("#joint-msg").inner_text()
+    assert "Release stop" in page.locator("#stop-note").inner_text()
+    assert page.evaluate("document.body.classList.contains('stopped')")
+    assert page.locator("#btn-go").is_disabled() and page.locator(".jog button").first.is_disabled()
+    assert float(page.evaluate("getComputedStyle(document.querySelector('#card-joints .slider')).opacity")) < 0.6
+    # the API's own refusal names the button too
+    r = _api(live, "PUT", "/api/joints", {"q_deg": [1.0, 0.0, 0.0]})
+    assert r.status_code == 409 and "Release stop button" in r.json()["detail"]
+    page.locator("#btn-release").tap()
+    wait_for(lambda: page.locator("#pill-mode").inner_text() == "ready", 10, what="released")
+    assert not page.locator("#btn-go").is_disabled() and page.locator("#stop-note").inner_text() == ""
+    page.close()
+
+
+def test_cancel_stops_tracking_for_good(context, live):
+    _home(live)
+    page = _open(context, live, "portrait", scene=False)
+    page.locator("#track").tap()
+    page.locator("#tare").tap()  # untared: no reference needed
+    page.locator("#btn-est-force").tap()
+    wait_for(lambda: (a := _state(live)["active_run"]) and a["track"], 30, what="the tracking run")
+    wait_for(lambda: page.locator("#btn-est-force").is_disabled(), 5, what="the button off while tracking")
+    assert "Cancel it first" in page.locator("#btn-est-force").get_attribute("title")
+    page.locator("#btn-est-force").tap(force=True)  # a second tap does nothing
+    assert _api(live, "GET", "/api/estimations?status=queued").json()["data"] == []
+    page.locator("#btn-cancel").tap()
+    wait_for(lambda: _state(live)["active_run"] is None, 30, what="the run cancelled")
+    page.wait_for_timeout(1500)
+    assert _state(live)["active_run"] is None  # and nothing started after it
+    assert not page.locator("#btn-est-force").is_disabled()
+    page.close()
+
+
+def test_the_target_and_load_boxes_follow_the_state_and_a_point_out_of_reach_is_offered(context, live):
+    _home(live)
+    page = _open(context, live, "landscape", scene=False)
+    assert _api(live, "PUT", "/api/joints", {"q_deg": [20.0, 10.0, 5.0]}).status_code == 200
+    assert _api(live, "PUT", "/api/simulation/load", {"force_n": [0, 0, -0.25]}).status_code == 200
+    wait_for(lambda: not _state(live)["joints"]["moving"], 15, what="the move")
+    p = _state(live)["platform"]["position_m"]
+    want = [f"{1000 * v:.1f}" for v in p]
+    wait_for(lambda: [page.locator(f"#{i}").get_attribute("placeholder") for i in ("tx", "ty", "tz")] == want, 5,
+             what="the target boxes showing where the sphere is")
+    assert [page.locator(f"#{i}").input_value() for i in ("tx", "ty", "tz")] == ["", "", ""]
+    wait_for(lambda: page.locator("#sim-fz").get_attribute("placeholder") == "-0.250", 5, what="the load box")
+    # Go with only z typed keeps x and y where they are; far too high: the nearest point is offered
+    page.locator("#tz").fill("200")
+    page.locator("#btn-go").tap()
+    wait_for(lambda: page.locator("#btn-nearest").is_visible(), 20, what="the nearest point offered")
+    assert "nearest point" in page.locator("#platform-msg").inner_text()
+    assert page.locator("#tz").input_value() == ""  # sent: the box shows the state again
+    page.locator("#btn-nearest").tap()
+    wait_for(lambda: "moving to" in page.locator("#platform-msg").inner_text(), 20, what="the move to it")
+    wait_for(lambda: not _state(live)["joints"]["moving"], 20, what="there")
+    assert _state(live)["platform"]["position_m"][2] > p[2] + 0.01  # it went up, to the edge of the workspace
+    page.close()
+
+
+def test_the_model_calibration_shows_its_poses_and_asks_before_moving(context, live):
+    _home(live)
+    page = _open(context, live, "landscape", scene=False)
+    page.locator("#card-calibration > summary").tap()
+    page.locator("#mcal-start").tap()
+    wait_for(lambda: page.locator("#mcal-plan li").count() == 4, 10, what="the 4 poses listed")
+    items = page.locator("#mcal-plan li").all_inner_texts()
+    assert items[0].startswith("pose 1: (0.0, 0.0, 0.0)") and "held out" in items[3] and "g hung" in items[1]
+    assert "confirm" in page.locator("#mcal-msg").inner_text()
+    assert _api(live, "GET", "/api/calibration/model").status_code == 404  # nothing started, nothing moved
+    assert not _state(live)["joints"]["moving"]
+    page.locator("#mcal-back").tap()
+    assert page.locator("#mcal-plan").is_hidden() and page.locator("#mcal-start").is_visible()
+    page.locator("#mcal-start").tap()
+    page.locator("#mcal-confirm").tap()
+    wait_for(lambda: _api(live, "GET", "/api/calibration/model").status_code == 200, 10, what="the run started")
+    assert _api(live, "DELETE", "/api/calibration/model").status_code == 200
+    def over():
+        r = _api(live, "GET", "/api/calibration/model")
+        return r.status_code == 404 or r.json()["status"] not in ("running", "waiting")
+
+    wait_for(over, 60, what="the run cancelled")
+    _api(live, "DELETE", "/api/calibration/model")  # its record too
+    page.close()
+
+
 # --- the 3-D view's rendering budget (static/viser_render.js) ---------------------------------
 _RENDER_STATE_JS = """() => { const s = window.__trirodRenderState;
   return s && {renderer: s.renderer, software: s.software, capFps: s.capFps, tailFps: s.tailFps,

@@ -35,6 +35,14 @@ def start_run(body: ModelCalibrationCreate, sessions: SessionsDep, _auth: TokenD
     return call(sessions.model.start, body)
 
 
+@router.get("/plan", response_model=ModelCalibrationCreate)
+def default_plan() -> ModelCalibrationCreate:
+    """The default run: the poses the robot will be moved through (and at which the mass hangs),
+    the held-out pose, the mass. The page shows them and asks before it POSTs them; send this
+    body (changed or not) to POST /api/calibration/model. Moves nothing."""
+    return ModelCalibrationCreate()
+
+
 @router.get("", response_model=ModelCalibrationPublic, responses=errors(404, e404=NO_RUN))
 def get_run(sessions: SessionsDep) -> ModelCalibrationPublic:
     """The run: phase and progress, what it waits for, its samples, and once fitted the result
