@@ -30,7 +30,7 @@ from app.version import package_version
 from . import viser_proxy
 from .access import SAFE_METHODS, AccessGuard, AccessRule
 from .api.routes import calibration, cameras, estimations, force, health, joints, platform, simulation, state, stop
-from .api.routes import camera_calibration, model_calibration
+from .api.routes import asyncapi, camera_calibration, model_calibration
 from .calibration import CalibrationService
 from .calibration_sessions import CalibrationSessions
 from .force import ForceStream
@@ -138,6 +138,8 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         title="TriRod dashboard API",
         version=package_version(),
         summary="Joints, state, estimations, cameras and calibration of a TriRod (SI units).",
+        description="The WebSockets (the state, the force stream, the 3-D view) are described in AsyncAPI at "
+                    "[/asyncapi.json](/asyncapi.json).",
         lifespan=lifespan,
     )
     app.state.settings = settings
@@ -157,7 +159,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     _install_error_handlers(app)
     for module in (health, state, joints, platform, estimations, cameras, calibration, stop, simulation, force):
         app.include_router(module.router)
-    for module in (camera_calibration, model_calibration):
+    for module in (camera_calibration, model_calibration, asyncapi):
         app.include_router(module.router)
     app.include_router(proxy)
 

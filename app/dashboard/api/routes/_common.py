@@ -16,14 +16,18 @@ from ...motion import Refused
 SERVICE_TIMEOUT_S = 3.0
 
 _STATUS = {"invalid": 422, "conflict": 409, "unavailable": 503, "busy": 429}
+RETRY_AFTER_S = 2
+"""A 429 (the run queue full) says when to try again [s]: a single estimate takes about that."""
 
 
 def refused_to_http(exc: Refused) -> HTTPException:
     """The HTTP answer of a refusal (with ``nearest_m`` in the error body when it names a point)."""
     code = _STATUS.get(exc.kind, 409)
+    headers = {"Retry-After": str(RETRY_AFTER_S)} if code == 429 else None
     if exc.nearest_m is not None:
-        return HTTPException(status_code=code, detail={"detail": exc.reason, "nearest_m": exc.nearest_m})
-    return HTTPException(status_code=code, detail=exc.reason)
+        return HTTPException(status_code=code, detail={"detail": exc.reason, "nearest_m": exc.nearest_m},
+                             headers=headers)
+    return HTTPException(status_code=code, detail=exc.reason, headers=headers)
 
 
 async def await_service(fut: cf.Future) -> Any:
@@ -45,4 +49,7 @@ def errors(*codes: int, **described: str) -> dict[int | str, dict[str, Any]]:
     out: dict[int | str, dict[str, Any]] = {}
     for code in codes:
         out[code] = {"model": ErrorPublic, "description": described.get(f"e{code}", text.get(code, "error"))}
+        if code == 429:
+            out[code]["headers"] = {"Retry-After": {"description": "seconds to wait before trying again",
+                                                    "schema": {"type": "integer", "minimum": 1}}}
     return out

@@ -1,6 +1,8 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Query, status
+from typing import Annotated
+
+from fastapi import APIRouter, Body, HTTPException, Query, status
 
 from app.contracts.estimates import EstimationCreate, ForceHistoryPublic, ForcePoint, MethodsPublic
 from app.contracts.runs import Run, RunCreated, RunsPublic
@@ -11,12 +13,23 @@ from ._common import errors, refused_to_http
 
 router = APIRouter(prefix="/api/estimations", tags=["estimations"])
 
+EXAMPLES = {
+    "joints": {"summary": "estimate the joints", "value": {"kind": "joints"}},
+    "reference": {"summary": "the unloaded reference (tared forces are measured against it)",
+                  "value": {"kind": "joints", "options": {"set_reference": True}}},
+    "force": {"summary": "a tared force (after the reference, at its joints)", "value": {"kind": "force"}},
+    "tracking": {"summary": "track the force for 10 s, untared (anywhere)",
+                 "value": {"kind": "force", "options": {"track": True, "tare": False, "duration_s": 10}}},
+}
+"""The request bodies /docs offers (the first prefilled): each valid (a test posts them in order)."""
+
 
 @router.post("", response_model=RunCreated, status_code=status.HTTP_201_CREATED,
              responses=errors(401, 409, 413, 422, 429, 503,
                               e409="a tared force needs an unloaded reference at the present joints",
                               e503="no estimators or no cameras"))
-def create_estimation(body: EstimationCreate, runs: RunsDep, _auth: TokenDep) -> RunCreated:
+def create_estimation(body: Annotated[EstimationCreate, Body(openapi_examples=EXAMPLES)], runs: RunsDep,
+                      _auth: TokenDep) -> RunCreated:
     """Queue an estimation of the joints or of the force on the sphere from the live images.
     Runs execute one at a time, in named phases (settle, capture, fit); follow one with
     GET /api/estimations/{id} or the state's ``active_run``. A force is tared by default:

@@ -29,8 +29,12 @@ async def get_state(hub: HubDep) -> Response:
 @router.get(
     "/stream",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {"schema": {"$ref": "#/components/schemas/StatePublic"}}},
-                     "description": "server-sent events `state`, each `data:` a StatePublic, with `id:` its seq"},
+    responses={200: {"content": {"text/event-stream": {
+                         "schema": {"type": "string", "description": "an endless text/event-stream: `retry:`, then "
+                                    "events `id: <seq>`, `event: state`, `data: <StatePublic as JSON>`"},
+                         "example": 'retry: 1000\n\nid: 42\nevent: state\ndata: {"seq": 42, ...}\n\n'}},
+                     "description": "server-sent events `state`, each `data:` a StatePublic (schema "
+                                    "#/components/schemas/StatePublic; also /asyncapi.json), with `id:` its seq"},
                **errors(422)},
 )
 async def stream_state(
