@@ -22,6 +22,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from model import RobotConfig
 from model.fusion import ForcePublisher
 from model.servo.calibration import ServoCalibration
@@ -34,6 +36,8 @@ log = logging.getLogger("trirod.force")
 
 HUB_PERIOD_S = 0.1
 """The fused force goes onto the hub (state, page, scene) at most this often [s]."""
+CHANGE_N = 1e-4
+"""A fused (or currents') force or sd that moved less than this [N] is not published again."""
 SUBSCRIBER_QUEUE = 64
 """Messages a slow subscriber may fall behind by before the oldest are dropped."""
 
@@ -63,6 +67,7 @@ class ForceStream:
         self._lock = threading.Lock()
         self._seq = 0
         self._last_hub = 0.0
+        self._published = None
         self._failing = ""
 
     # ------------------------------------------------------------------ the control thread
@@ -99,10 +104,26 @@ class ForceStream:
         text = msg.to_json() if due else ""  # encoded once, and only for a subscriber due a message
         for sub in due:
             sub.loop.call_soon_threadsafe(_offer, sub.queue, text)
-        if now - self._last_hub >= HUB_PERIOD_S:
+        if now - self._last_hub >= HUB_PERIOD_S and self._changed(msg):
             self._last_hub = now
             self._seq += 1
+            self._published = msg
             self.hub.publish(FusionPart(self._seq, msg))
+
+    def _changed(self, msg) -> bool:
+        """Worth a new state: the fused or vision estimate, the sources or the verdict moved (a
+        robot at rest with nothing new measured publishes nothing)."""
+        old = self._published
+        if old is None or old.sources != msg.sources or old.information != msg.information:
+            return True
+        if (old.vision is None) != (msg.vision is None) or (msg.vision is not None and
+                                                              old.vision.t_capture != msg.vision.t_capture):
+            return True
+        if (old.currents is None) != (msg.currents is None):
+            return True
+        bands = [(old.fused, msg.fused)] + ([(old.currents, msg.currents)] if msg.currents is not None else [])
+        return any(float(np.max(np.abs(a.force - b.force))) > CHANGE_N or float(np.max(np.abs(a.sd - b.sd))) > CHANGE_N
+                   for a, b in bands)
 
     # ------------------------------------------------------------------ any thread
     def add_vision(self, estimate, capture_monotonic: float) -> None:
@@ -119,6 +140,10 @@ class ForceStream:
         with self._lock:
             self._subscribers.append(sub)
         return sub.queue, sub
+
+    def has_subscribers(self) -> bool:
+        """Someone wants every reading (the motion service then reads at the control rate at rest)."""
+        return bool(self._subscribers)
 
     def unsubscribe(self, token: object) -> None:
         with self._lock:

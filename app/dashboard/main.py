@@ -84,6 +84,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         force_stream = ForceStream(hub, built.config, _servo_calibration(settings),
                                    control_rate_hz=settings.control_rate_hz)
         motion.on_reading.append(force_stream.on_reading)
+        motion.full_rate_wanted = force_stream.has_subscribers
         previews = PreviewService(hub, built.cameras, rate_hz=settings.camera_rate_hz,
                                   preview_width=settings.preview_width)
         hub.set_cameras_unavailable(previews.unavailable)

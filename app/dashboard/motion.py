@@ -21,6 +21,7 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -51,6 +52,9 @@ STALE_AFTER_S = 0.1
 BUS_LOST_AFTER_S = 0.3
 """A bus that has not answered for this long is lost: the stop is latched [s]."""
 RETRY_PERIOD_S = 0.5
+IDLE_RATE_HZ = 20.0
+"""Servo reads per second while the robot rests and nobody wants every reading (a fault is
+still seen within 0.05 s, a lost bus latched within 0.35 s); a command wakes the loop at once."""
 """How often a lost bus is tried while it does not answer [s]."""
 WAYPOINT_REACHED = math.radians(0.3)
 """A path's setpoint moves on to the next waypoint once this close to the present one [rad]."""
@@ -113,6 +117,10 @@ class MotionService:
         self.hub = hub
         self.robot = robot
         self.period = 1.0 / float(rate_hz)
+        self.idle_period = max(self.period, 1.0 / IDLE_RATE_HZ)
+        self.full_rate_wanted: Callable[[], bool] = lambda: False
+        """True while someone wants every reading at the control rate (a force stream subscriber):
+        then the loop reads at ``rate_hz`` even at rest (set before :meth:`start`)."""
         self.max_joint_speed = float(max_joint_speed)
         self._path_step = float(path_step)
         self._commands: queue.Queue = queue.Queue()
@@ -262,11 +270,19 @@ class MotionService:
                     cmd = None
             now = time.monotonic()
             if now >= next_tick:
-                next_tick = max(next_tick + self.period, now)
+                next_tick = max(next_tick + self._period_now(), now)
             self._advance_setpoint()
             reading = self._read()
             self._publish_if_changed(reading)
             self._send_replies()
+
+    def _period_now(self) -> float:
+        """The control period, or the idle one while the robot rests and nobody wants every
+        reading: nothing to compute when nothing changes."""
+        part = self._part
+        resting = (part is not None and not part.moving and not self._path
+                   and bool(np.max(np.abs(part.velocity)) < SETTLED_SPEED))
+        return self.idle_period if resting and not self.full_rate_wanted() else self.period
 
     def _handle_safely(self, cmd: Any) -> None:
         try:

@@ -535,6 +535,33 @@ def test_a_preview_the_client_has_is_not_sent_again(home):
     assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == r.headers["etag"]
 
 
+def test_at_rest_with_no_subscriber_the_servos_are_read_at_the_idle_rate(home):
+    """Nothing to compute when nothing changes: at rest the control loop reads 20 times a second
+    (a fault is still seen within 0.05 s), every reading again once a force stream client connects."""
+    from app.dashboard.motion import IDLE_RATE_HZ
+
+    motion = home.app.state.motion
+    stamps: list[float] = []
+    motion.on_reading.append(lambda reading, _part: stamps.append(reading.timestamp))
+    try:
+        time.sleep(0.5)
+        stamps.clear()
+        time.sleep(2.0)
+        idle = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+        assert 0.6 * IDLE_RATE_HZ < idle < 1.3 * IDLE_RATE_HZ, idle
+        state = home.get("/api/state").json()
+        with home.websocket_connect("/api/force/ws") as ws:
+            ws.receive_text()
+            stamps.clear()
+            msgs = [json.loads(ws.receive_text()) for _ in range(40)]
+        full = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+        assert full > 3 * IDLE_RATE_HZ, full  # 100 Hz nominally, on a busy machine fewer
+        assert np.all(np.diff([m["seq"] for m in msgs]) == 1)  # and every reading sent
+        assert state["joints"]["read_age_s"] < 2.0 / IDLE_RATE_HZ + 0.1
+    finally:
+        motion.on_reading.pop()
+
+
 def test_read_age_is_the_age_of_the_servo_reading_at_rest(home):
     time.sleep(1.5)  # at rest: no new state is published, the servos are read all the while
     ages = [home.get("/api/state").json()["joints"]["read_age_s"] for _ in range(3)]
