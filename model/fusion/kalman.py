@@ -308,6 +308,7 @@ class ForceFusion:
         k = max(i for i, e in enumerate(entries) if e.time <= v.time)  # fuse after entry k
         base = entries[k]
         nxt = self._next_currents(entries, k)
+        nxt = nxt if nxt is not None else self._last_motion  # the motion around the capture time
         nis = base.nis
         x, P = self._predict(base.x, base.P, v.time - base.time, nxt, reset=False, nis=nis, t_end=v.time)
         vnis, innov, _ = self._innovation(x, P, v)
@@ -339,7 +340,6 @@ class ForceFusion:
         """The history with ``meas`` inserted after entry ``k`` (its state ``xp``) and every later
         entry applied again from there; the filter's state becomes the last one."""
         x, P = xp
-        nxt = nxt if nxt is not None else self._last_motion
         new = entries[: k + 1] + [_Entry(meas.time, meas, x.copy(), P.copy(), nis)]
         t_prev = meas.time
         t_cur = entries[k].time if isinstance(entries[k].meas, CurrentsMeasurement) else meas.time

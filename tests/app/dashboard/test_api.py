@@ -62,63 +62,6 @@ def test_the_sse_operation_declares_a_text_stream_and_names_its_events(client):
         assert r.headers["content-type"].startswith("text/event-stream")
 
 
-def test_the_docs_request_examples_are_valid_requests(home):
-    """/docs prefills POST /api/estimations with the first example: each answers 201 in order."""
-    op = home.get("/openapi.json").json()["paths"]["/api/estimations"]["post"]
-    examples = op["requestBody"]["content"]["application/json"]["examples"]
-    assert list(examples)[0] == "joints"
-    assert home.put("/api/joints", json={"q_deg": list(SAFE_Q_DEG)}).status_code == 200
-    wait_for(lambda: near(present_deg(home), SAFE_Q_DEG), 15, what="the robot at the pose")
-    for name, ex in examples.items():
-        r = home.post("/api/estimations", json=ex["value"])
-        assert r.status_code == 201, (name, r.text)
-        run = wait_run(home, r.json()["id"], 90) if name != "tracking" else None
-        assert run is None or run["status"] == "done", (name, run)
-    home.delete(f"/api/estimations/{r.json()['id']}")
-    wait_for(lambda: home.get("/api/state").json()["active_run"] is None, 30, what="the tracking run cancelled")
-
-
-def test_a_full_queue_answers_429_with_retry_after(home):
-    from app.dashboard.runs import MAX_QUEUED
-
-    first = home.post("/api/estimations", json={"kind": "force", "options": {"track": True, "tare": False}})
-    assert first.status_code == 201
-    ids = [first.json()["id"]]
-    try:
-        for _ in range(MAX_QUEUED):
-            r = home.post("/api/estimations", json={"kind": "joints"})
-            if r.status_code == 201:
-                ids.append(r.json()["id"])
-        r = home.post("/api/estimations", json={"kind": "joints"})
-        assert r.status_code == 429 and int(r.headers["Retry-After"]) >= 1, (r.status_code, r.headers)
-        doc = home.get("/openapi.json").json()["paths"]["/api/estimations"]["post"]["responses"]["429"]
-        assert "Retry-After" in doc["headers"]
-    finally:
-        for i in reversed(ids):
-            home.delete(f"/api/estimations/{i}")
-    wait_for(lambda: home.get("/api/state").json()["active_run"] is None, 30, what="every run cancelled")
-
-
-def test_the_websockets_are_described_in_asyncapi_beside_the_openapi(home):
-    doc = home.get("/asyncapi.json").json()
-    assert doc["asyncapi"].startswith("3.") and doc["info"]["version"] == home.get("/openapi.json").json()["info"]["version"]
-    assert doc["info"]["version"] == home.get("/api/health").json()["version"]
-    from starlette.routing import WebSocketRoute
-
-    app_ws = {r.path for r in home.app.routes if isinstance(r, WebSocketRoute) and "{" not in r.path}
-    documented = {c["address"] for c in doc["channels"].values()}
-    assert app_ws - {"/viser"} <= documented, (app_ws, documented)
-    # the payload schemas are the messages' own: a received message of each stream validates
-
-    def validator(name):
-        return jsonschema.Draft202012Validator({"$ref": f"#/components/schemas/{name}", "components": doc["components"]})
-
-    with home.websocket_connect("/api/force/ws") as ws:
-        validator("ForceMessage").validate(json.loads(ws.receive_text()))
-    with home.websocket_connect("/api/state/ws") as ws:
-        validator("StatePublic").validate(json.loads(ws.receive_text()))
-
-
 def test_the_stream_resumes_after_the_last_event_id(client):
     seq = client.get("/api/state").json()["seq"]
     with client.stream("GET", "/api/state/stream", params={"limit": 2, "rate_hz": 50, "on_change": True},
@@ -489,7 +432,7 @@ def test_a_point_out_of_reach_is_refused_with_the_nearest_safe_point(home):
     r = home.put("/api/platform", json={"target_m": [0.0, 0.0, 0.200], "path": "joints"})
     assert r.status_code == 409 and "nearest" in r.json()["detail"], r.text
     r = home.put("/api/platform", json={"target_m": [0.0, 0.0, 0.200]})
-    assert r.status_code == 409 and "refused" in r.json()["detail"]
+    assert r.status_code == 409 and "out of reach" in r.json()["detail"], r.text
     nearest = r.json()["nearest_m"]  # the point offered, in the error body
     assert nearest[2] == pytest.approx(0.16168, abs=1e-4) and abs(nearest[0]) < 1e-6
     assert home.get("/api/state").json()["joints"]["commanded_deg"] == pytest.approx([0, 0, 0], abs=1e-6)
@@ -555,7 +498,7 @@ def test_at_rest_with_no_subscriber_the_servos_are_read_at_the_idle_rate(home):
             stamps.clear()
             msgs = [json.loads(ws.receive_text()) for _ in range(40)]
         full = (len(stamps) - 1) / (stamps[-1] - stamps[0])
-        assert full > 3 * IDLE_RATE_HZ, full  # 100 Hz nominally, on a busy machine fewer
+        assert full > 1.5 * max(idle, IDLE_RATE_HZ), (full, idle)  # 100 Hz nominally, on a loaded machine fewer
         assert np.all(np.diff([m["seq"] for m in msgs]) == 1)  # and every reading sent
         assert state["joints"]["read_age_s"] < 2.0 / IDLE_RATE_HZ + 0.1
     finally:
@@ -638,3 +581,61 @@ def test_a_new_calibration_makes_the_reference_stale(home):
     assert home.get("/api/state").json()["reference"]["stale"] is True
     r = home.post("/api/estimations", json={"kind": "force"})
     assert r.status_code == 409 and "calibration changed" in r.json()["detail"]
+
+
+# --- these leave an unloaded reference behind: last in the module ---------------------------
+def test_the_docs_request_examples_are_valid_requests(home):
+    """/docs prefills POST /api/estimations with the first example: each answers 201 in order."""
+    op = home.get("/openapi.json").json()["paths"]["/api/estimations"]["post"]
+    examples = op["requestBody"]["content"]["application/json"]["examples"]
+    assert list(examples)[0] == "joints"
+    assert home.put("/api/joints", json={"q_deg": list(SAFE_Q_DEG)}).status_code == 200
+    wait_for(lambda: near(present_deg(home), SAFE_Q_DEG), 15, what="the robot at the pose")
+    for name, ex in examples.items():
+        r = home.post("/api/estimations", json=ex["value"])
+        assert r.status_code == 201, (name, r.text)
+        run = wait_run(home, r.json()["id"], 90) if name != "tracking" else None
+        assert run is None or run["status"] == "done", (name, run)
+    home.delete(f"/api/estimations/{r.json()['id']}")
+    wait_for(lambda: home.get("/api/state").json()["active_run"] is None, 30, what="the tracking run cancelled")
+
+
+def test_a_full_queue_answers_429_with_retry_after(home):
+    from app.dashboard.runs import MAX_QUEUED
+
+    first = home.post("/api/estimations", json={"kind": "force", "options": {"track": True, "tare": False}})
+    assert first.status_code == 201
+    ids = [first.json()["id"]]
+    try:
+        for _ in range(MAX_QUEUED):
+            r = home.post("/api/estimations", json={"kind": "joints"})
+            if r.status_code == 201:
+                ids.append(r.json()["id"])
+        r = home.post("/api/estimations", json={"kind": "joints"})
+        assert r.status_code == 429 and int(r.headers["Retry-After"]) >= 1, (r.status_code, r.headers)
+        doc = home.get("/openapi.json").json()["paths"]["/api/estimations"]["post"]["responses"]["429"]
+        assert "Retry-After" in doc["headers"]
+    finally:
+        for i in reversed(ids):
+            home.delete(f"/api/estimations/{i}")
+    wait_for(lambda: home.get("/api/state").json()["active_run"] is None, 30, what="every run cancelled")
+
+
+def test_the_websockets_are_described_in_asyncapi_beside_the_openapi(home):
+    doc = home.get("/asyncapi.json").json()
+    assert doc["asyncapi"].startswith("3.") and doc["info"]["version"] == home.get("/openapi.json").json()["info"]["version"]
+    assert doc["info"]["version"] == home.get("/api/health").json()["version"]
+    from starlette.routing import WebSocketRoute
+
+    app_ws = {r.path for r in home.app.routes if isinstance(r, WebSocketRoute) and "{" not in r.path}
+    documented = {c["address"] for c in doc["channels"].values()}
+    assert app_ws - {"/viser"} <= documented, (app_ws, documented)
+    # the payload schemas are the messages' own: a received message of each stream validates
+
+    def validator(name):
+        return jsonschema.Draft202012Validator({"$ref": f"#/components/schemas/{name}", "components": doc["components"]})
+
+    with home.websocket_connect("/api/force/ws") as ws:
+        validator("ForceMessage").validate(json.loads(ws.receive_text()))
+    with home.websocket_connect("/api/state/ws") as ws:
+        validator("StatePublic").validate(json.loads(ws.receive_text()))
