@@ -358,7 +358,7 @@ function plotted_points() {
 function drawPlot() {
   const c = $("force-plot"), g = c.getContext("2d");
   const dpr = window.devicePixelRatio || 1;
-  const W = Math.max(200, c.clientWidth || 360), H = Math.max(100, c.clientHeight || 150);
+  const W = Math.max(200, c.clientWidth || 360), H = Math.max(90, c.clientHeight || 120);
   if (c.width !== Math.round(W * dpr) || c.height !== Math.round(H * dpr)) { c.width = Math.round(W * dpr); c.height = Math.round(H * dpr); }
   g.setTransform(dpr, 0, 0, dpr, 0, 0);
   g.clearRect(0, 0, W, H);
@@ -452,8 +452,9 @@ function connectForceStream() {  // vision, currents and their fusion (the hapti
     setProp($("fusion-note"), "title", m.information.reason);
     $("fusion-note").classList.toggle("no-info", !m.information.force);
     const sm = m.servo_model;
-    setText($("servo-note"), sm.calibrated ? `servo model calibrated (${sm.source})` :
-      "servo model uncalibrated (datasheet constants): the currents are not used; run trirod calibrate servos");
+    setText($("servo-note"), sm.calibrated ? `servo model calibrated (${sm.source})` : "servo model uncalibrated: currents not used");
+    setProp($("servo-note"), "title", sm.calibrated ? "" : "the datasheet's servo constants: the currents carry no force " +
+      "information at these loads (run trirod calibrate servos, then trirod serve --servo-calibration FILE)");
     setProp($("servo-note"), "className", "muted " + (sm.calibrated ? "" : "warn-text"));
     if ($("plot-source").value !== "vision") drawPlot();
   };
