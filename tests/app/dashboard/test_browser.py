@@ -153,9 +153,37 @@ def test_the_page_and_the_scene_on_a_tablet(context, live, viewport):
     assert page.locator("#pill-model").inner_text() == "uncalibrated" and "uncalibrated" in note
     # the nominal cameras: what a vision-corrected move costs with them, where it is asked for
     assert "not registered" in page.locator("label:has(#corrected)").get_attribute("title")
+    _no_card_over_another_and_a_plot_with_legend_and_time_axis(page, viewport)
     page.wait_for_timeout(1000)
     page.screenshot(path=str(ARTIFACTS / f"{viewport}.png"))
     page.close()
+
+
+CARDS = ("#view", "#card-joints", "#card-state", "#card-runs", "#card-cameras", "#card-calibration")
+
+
+def _no_card_over_another_and_a_plot_with_legend_and_time_axis(page, viewport):
+    """Issue 23: the force plot lay under the Calibration card at 1180 x 820, without a legend
+    or a time axis."""
+    import cv2
+    import numpy as np
+
+    boxes = {sel: page.locator(sel).bounding_box() for sel in CARDS}
+    for i, a in enumerate(CARDS):
+        for b in CARDS[i + 1:]:
+            assert not _overlaps(boxes[a], boxes[b]), (viewport, a, b, boxes[a], boxes[b])
+    plot = page.locator("#force-plot").bounding_box()
+    state = boxes["#card-state"]
+    assert state["y"] <= plot["y"] and plot["y"] + plot["height"] <= state["y"] + state["height"] + 0.5
+    page.select_option("#plot-source", "fused")
+    page.wait_for_timeout(1500)  # the fused stream, 10 messages a second
+    img = cv2.imdecode(np.frombuffer(page.locator("#force-plot").screenshot(), np.uint8), cv2.IMREAD_COLOR)
+    h = img.shape[0]
+    top, bottom = img[: int(0.12 * h)], img[int(0.86 * h):]
+    for bgr in ((77, 72, 229), (108, 164, 48), (253, 139, 61)):  # the legend's fx, fy, fz swatches
+        assert (np.abs(top.astype(int) - bgr).sum(axis=2) < 40).sum() > 10, bgr
+    assert (bottom.max(axis=2) > 120).sum() > 30  # the time axis' labels
+    page.select_option("#plot-source", "vision")
 
 
 def test_previews_are_fetched_when_new_not_polled_and_follow_a_move(context, live):
@@ -276,34 +304,6 @@ def test_tare_uncertainty_stale_marks_and_reload(context, live):
 
 
 # --- issue 23: the page's frictions --------------------------------------------------------------
-CARDS = ("#view", "#card-joints", "#card-state", "#card-runs", "#card-cameras", "#card-calibration")
-
-
-@pytest.mark.parametrize("viewport", list(VIEWPORTS))
-def test_no_card_lies_over_another_and_the_force_plot_has_a_legend_and_a_time_axis(context, live, viewport):
-    _home(live)
-    page = _open(context, live, viewport, scene=False)
-    boxes = {sel: page.locator(sel).bounding_box() for sel in CARDS}
-    for i, a in enumerate(CARDS):
-        for b in CARDS[i + 1:]:
-            assert not _overlaps(boxes[a], boxes[b]), (viewport, a, b, boxes[a], boxes[b])
-    plot = page.locator("#force-plot").bounding_box()
-    state = boxes["#card-state"]
-    assert state["y"] <= plot["y"] and plot["y"] + plot["height"] <= state["y"] + state["height"] + 0.5
-    page.select_option("#plot-source", "fused")
-    page.wait_for_timeout(1500)  # the fused stream, 10 messages a second
-    import cv2
-    import numpy as np
-
-    img = cv2.imdecode(np.frombuffer(page.locator("#force-plot").screenshot(), np.uint8), cv2.IMREAD_COLOR)
-    h = img.shape[0]
-    top, bottom = img[: int(0.12 * h)], img[int(0.86 * h):]
-    for bgr in ((77, 72, 229), (108, 164, 48), (253, 139, 61)):  # the legend's fx, fy, fz swatches
-        assert (np.abs(top.astype(int) - bgr).sum(axis=2) < 40).sum() > 10, bgr
-    assert (bottom.max(axis=2) > 120).sum() > 30  # the time axis' labels
-    page.close()
-
-
 def test_while_stopped_the_controls_are_inactive_and_a_drag_sends_nothing(context, live):
     _home(live)
     page = _open(context, live, "landscape", scene=False)
