@@ -85,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
                 last_seq = seq
                 if not args.quiet:
                     vis = msg["vision"]
-                    print(f"{seq:7d}  fz fused {_fmt(msg['fused'])}  currents {_fmt(msg['currents'])}  "
+                    cur = msg["currents"] if msg["currents"] and msg["currents"]["informative"] else None
+                    fused = _fmt(msg["fused"]) if msg["information"]["force"] else "  no force information"
+                    print(f"{seq:7d}  fz fused {fused}  currents {_fmt(cur)}  "
                           f"vision {_fmt(vis)}{'' if vis is None or vis['accepted'] else ' (not fused)'}  "
                           f"[{','.join(msg['sources'])}]  {latency_ms[-1] if latency_ms else float('nan'):5.1f} ms")
                 if not args.quiet and time.monotonic() - t_print >= 1.0 and len(received) > 1:
