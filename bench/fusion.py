@@ -461,9 +461,10 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
             raise RuntimeError(f"the unloaded reference failed: {ref}")
         run_id = track(True)
         t_end = time.monotonic() + (seconds - untared_s)
-        while time.monotonic() < t_end:
+        while time.monotonic() < t_end:  # the first phase's rests and loads (moves would leave the reference)
             time.sleep(float(rng.uniform(1.5, 5.0)))
-            set_load(random_load())
+            if rng.random() < 0.25 / 0.55:
+                set_load(random_load())
         _request(server.port, "DELETE", f"/api/estimations/{run_id}")
     finally:
         stop.set()
