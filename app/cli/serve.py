@@ -67,9 +67,6 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 
 def _run(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from app.dashboard.main import create_app
     from app.dashboard.setup import build_setup, check_store
 
     settings = settings_from_args(args)
@@ -85,6 +82,10 @@ def _run(args: argparse.Namespace) -> int:
         reads = "state-changing requests need the token" if settings.anonymous_read else \
             "every request but the page and /api/health needs the token"
         print(f"trirod serve: not on loopback: {reads}", flush=True)
+    import uvicorn  # the web stack only once the setup is good: a bad file or device is said sooner
+
+    from app.dashboard.main import create_app
+
     app = create_app(settings, setup=setup)
     uvicorn.run(
         app,
