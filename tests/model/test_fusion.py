@@ -199,9 +199,11 @@ def test_an_outlier_is_gated_and_a_confirmed_step_is_taken() -> None:
     assert not ff.add_vision(VisionMeasurement(t, np.array([3.0, 0, 0]), VISION_SD**2 * np.eye(3)))
     assert "gate" in ff.estimate().vision_rejected
     assert abs(ff.estimate().force[0]) < 0.01
+    assert ff.estimate().std[0] > 1.5  # until the next estimate decides, the 2-sigma band covers the candidate too
     t += DT
     _static(ff, t, np.zeros(3))
     assert ff.add_vision(VisionMeasurement(t, np.array([0.0, 0, 0.002]), VISION_SD**2 * np.eye(3)))  # back to normal
+    assert ff.estimate().std[0] < 0.02  # an outlier after all: the band narrows again
     # a real step: two estimates in a row agree on it
     for _ in range(2):
         t += DT
@@ -242,3 +244,42 @@ def test_the_documented_schema_is_the_code_s() -> None:
 
     doc = Path(__file__).resolve().parents[2] / "docs" / "force_message.schema.json"
     assert json.loads(doc.read_text()) == FORCE_MESSAGE_SCHEMA
+
+
+def test_untared_vision_at_one_pose_is_not_averaged_below_its_model_mismatch() -> None:
+    """An untared estimate carries the model's static mismatch (the same at one pose): a hundred
+    of them at rest leave the band at that mismatch, while tared ones narrow it to theirs."""
+    opts = FusionOptions()
+    for tared, at_least, at_most in ((False, 0.9 * opts.vision_floor_untared, 1.1 * opts.vision_floor_untared),
+                                     (True, 0.0, 0.01)):
+        ff = ForceFusion(opts)
+        t = 0.0
+        for k in range(1000):
+            t += DT
+            _static(ff, t, np.zeros(3))
+            if k % 10 == 0:
+                ff.add_vision(VisionMeasurement(t, np.array([0.0, 0.0, -0.3]), VISION_SD**2 * np.eye(3), tared=tared))
+        sd = ff.estimate().std
+        assert np.all(sd >= at_least) and np.all(sd <= at_most), (tared, sd)
+
+
+def test_with_nothing_measured_the_band_opens_back_to_the_prior() -> None:
+    """A held estimate does not keep its narrow band: a second after the last measurement the
+    force's random walk opens (a load may be hung at any moment), up to the prior's sd."""
+    opts = FusionOptions()
+    ff = ForceFusion(opts)
+    t = 0.0
+    for k in range(100):
+        t += DT
+        _static(ff, t, np.zeros(3))
+        if k % 10 == 0:
+            ff.add_vision(VisionMeasurement(t, np.array([0.0, 0.0, -0.3]), VISION_SD**2 * np.eye(3)))
+    narrow = ff.estimate().std
+    assert np.all(narrow < 0.01)
+    sds = []
+    for _ in range(500):  # 5 s without vision, the servos at rest
+        t += DT
+        sds.append(_static(ff, t, np.zeros(3)).std.max())
+    assert sds[int(0.5 / DT)] < 0.02  # within the first second: the slow random walk only
+    assert sds[-1] == pytest.approx(opts.initial_force_sd, rel=0.01)  # then back to the prior, not beyond
+    assert np.all(np.diff(sds) >= -1e-12)
