@@ -515,8 +515,7 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
         "untared_phase": phase(~tared), "tared_phase": phase(tared),
         "vision_estimates": len(verr),
         "vision_error_n": _stats([float(np.linalg.norm(e)) for e, _, _ in verr]),
-        "vision_within_2sd_plus_untared_floor": float(np.mean([np.all(np.abs(e) <= 2 * np.hypot(s_, 0.3))
-                                                               for e, s_, _ in verr])) if verr else math.nan,
+        "vision_within_its_2sd": float(np.mean([np.all(np.abs(e) <= 2 * s_) for e, s_, _ in verr])) if verr else math.nan,
     }
     log(f"  dashboard: {out['scored']} messages scored, 2-sd coverage {out['fused_2sd_coverage']:.3f}, "
         f"informative {out['informative_fraction']:.3f}, {out['vision_estimates']} vision estimates, "

@@ -122,7 +122,9 @@ class ForcePublisher:
         ``capture_time`` (same clock as the readings); True if the filter fused it."""
         v: VisionMeasurement = vision_measurement(estimate, capture_time, self.options)
         ok = self.fusion.add_vision(v)
-        self._vision = VisionReport(ForceBand(v.force, v.covariance), float(capture_time), v.components,
+        # as a measurement of the force: an untared estimate's band includes the model's mismatch (the filter's b)
+        cov = v.covariance if v.tared else v.covariance + self.options.vision_floor_untared**2 * np.eye(3)
+        self._vision = VisionReport(ForceBand(v.force, cov), float(capture_time), v.components,
                                     bool(estimate.tared), ok, "" if ok else self.fusion.estimate().vision_rejected)
         return ok
 
