@@ -122,7 +122,7 @@ class CurrentsMeasurement:
     time: float
     """Time of the servo reading [s]."""
     z: np.ndarray
-    """(3,) ``tau_meas - tau_eq + J f_eq`` [N m]."""
+    """(3,) ``tau_meas - tau_eq + J f_eq`` [N m] (NaN: this reading is not fused, time only advances)."""
     J: np.ndarray
     """(3, 3) d(servo torques)/d(force) at the reading's equilibrium [m]."""
     white_var: np.ndarray
@@ -286,7 +286,7 @@ class ForceFusion:
         self._t = m.time
         self._last_motion = m
         self._push(_Entry(m.time, m, self._x.copy(), self._P.copy(), self._nis))
-        used = bool(self.options.use_currents and m.moving.any())
+        used = bool(self.options.use_currents and m.moving.any() and np.all(np.isfinite(m.z)))
         self.counts["currents"] += int(used)
         return self._output(used, consume=True)
 
