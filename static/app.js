@@ -19,7 +19,11 @@ async function api(method, path, body) {
   const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
   let data = null;
   try { data = await r.json(); } catch (e) { data = null; }
-  if (!r.ok) throw new Error(data && typeof data.detail === "string" ? data.detail : r.statusText);
+  if (!r.ok) {
+    const err = new Error(data && typeof data.detail === "string" ? data.detail : r.statusText);
+    err.status = r.status; err.body = data;  // e.g. nearest_m of a point out of reach
+    throw err;
+  }
   return data;
 }
 
@@ -60,6 +64,7 @@ class JointControl {
     this.slider.addEventListener("keydown", (e) => this.key(e));
     this.box.addEventListener("input", () => { this.touched = Date.now(); });
     this.box.addEventListener("change", () => {
+      if (isStopped()) { jointMessage(STOPPED_TEXT); this.follow(true); return; }
       const v = parseFloat(this.box.value);
       if (!Number.isFinite(v)) { jointMessage("enter a number"); this.follow(true); return; }
       this.set(v); commandJoint(this.i, v);
@@ -75,6 +80,7 @@ class JointControl {
   }
   down(e) {
     if (e.button !== undefined && e.button > 0) return;
+    if (isStopped()) { jointMessage(STOPPED_TEXT); return; }  // stopped: no drag, no request
     this.drag = { id: e.pointerId, x0: e.clientX, y0: e.clientY, v0: this.value, decided: e.pointerType === "mouse" };
     this.slider.setPointerCapture(e.pointerId);
     this.touched = Date.now();
@@ -101,6 +107,7 @@ class JointControl {
     const step = { ArrowRight: 0.1, ArrowUp: 0.1, ArrowLeft: -0.1, ArrowDown: -0.1, PageUp: 1, PageDown: -1 }[e.key];
     if (step === undefined) return;
     e.preventDefault();
+    if (isStopped()) { jointMessage(STOPPED_TEXT); return; }
     this.set(Math.round((this.value + step) * 10) / 10);
     this.touched = Date.now();
     commandJoint(this.i, this.value);
@@ -126,12 +133,17 @@ for (let i = 0; i < 3; i++) {
   joints.push(new JointControl(i, row));
 }
 function jointMessage(text) { setText($("joint-msg"), text); }
+const STOPPED_TEXT = "stopped: press Release stop (top right) to move the robot again";
+function isStopped() { return !!state && state.mode === "stopped"; }
+// The target and load boxes hold only what a person typed (emptied once it is sent); their
+// placeholders show the state as it is now, not what it was when the page loaded.
 
 // One command in flight; the latest wish waits. A command moves one joint from the goal the
 // robot has accepted (not from what the other controls show), so a refused value is never sent again.
 let inflight = false, wanted = null;
 function commandJoint(i, v) {
   if (!state) return;
+  if (isStopped()) { jointMessage(STOPPED_TEXT); return; }
   const base = wanted ? wanted.q : state.joints.commanded_deg.slice();
   base[i] = v;
   wanted = { q: base, i };
@@ -147,12 +159,22 @@ function flush() {
 }
 
 // ---------------------------------------------------------------- the sphere (inverse kinematics)
+function platformMessage(text, nearest_m) {  // a refusal that names a reachable point offers it, one tap to go
+  $("platform-msg").textContent = text;
+  const b = $("btn-nearest");
+  b.hidden = !nearest_m;
+  if (nearest_m) {
+    b.textContent = `Go to the nearest point (${fmt(nearest_m, 1000, 1)}) mm`;
+    b.onclick = () => { b.hidden = true; movePlatform(nearest_m.map((v) => v * 1000)); };
+  }
+}
 function movePlatform(target_mm) {
+  if (isStopped()) { platformMessage(STOPPED_TEXT); return; }
   const target_m = target_mm.map((v) => v / 1000);
-  $("platform-msg").textContent = "planning ...";
+  platformMessage("planning ...");
   api("PUT", "/api/platform", { target_m, path: "line" })
-    .then((r) => { $("platform-msg").textContent = `moving to (${fmt(r.target_m, 1000, 1)}) mm, ${r.waypoints} checked steps`; })
-    .catch((e) => { $("platform-msg").textContent = "refused: " + e.message; });
+    .then((r) => { platformMessage(`moving to (${fmt(r.target_m, 1000, 1)}) mm, ${r.waypoints} checked steps`); })
+    .catch((e) => { platformMessage("refused: " + e.message, e.body && e.body.nearest_m); });
 }
 for (const b of document.querySelectorAll(".jog button")) {
   b.addEventListener("click", () => {
@@ -166,8 +188,11 @@ const CORRECTED_TITLE = "close the loop: the cameras measure the sphere after ea
 const UNREGISTERED_NOTE = ". Camera poses not registered to the robot: the sphere lands 0.2 to 0.4 mm off " +
   "(0.03 mm once the cameras are calibrated with the board on its fixture, in the Calibration card)";
 $("btn-go").addEventListener("click", () => {
-  const p = ["tx", "ty", "tz"].map((id) => parseFloat($(id).value));
-  if (p.some((v) => !Number.isFinite(v))) { $("platform-msg").textContent = "enter x, y and z in mm"; return; }
+  const here = state ? state.platform.position_m.map((v) => v * 1000) : [NaN, NaN, NaN];
+  const p = ["tx", "ty", "tz"].map((id, k) => ($(id).value.trim() === "" ? here[k] : parseFloat($(id).value)));
+  if (p.some((v) => !Number.isFinite(v))) { platformMessage("enter x, y and z in mm"); return; }
+  if (isStopped()) { platformMessage(STOPPED_TEXT); return; }
+  for (const id of ["tx", "ty", "tz"]) $(id).value = "";  // sent: the boxes show the state again
   if (!$("corrected").checked) { movePlatform(p); return; }
   api("POST", "/api/platform/corrected", { target_m: p.map((v) => v / 1000), tolerance_m: 0.0001 })
     .then((r) => {
@@ -176,7 +201,6 @@ $("btn-go").addEventListener("click", () => {
     })
     .catch((e) => { $("platform-msg").textContent = "refused: " + e.message; });
 });
-let targetFilled = false;
 
 // ---------------------------------------------------------------- stop, estimation, load
 $("btn-stop").addEventListener("click", () => api("POST", "/api/stop", { reason: "STOP button (dashboard)" }).catch((e) => alert(e.message)));
@@ -192,8 +216,14 @@ function startRun(kind, extra) {
 $("btn-est-joints").addEventListener("click", () => startRun("joints"));
 $("btn-set-ref").addEventListener("click", () => startRun("joints", { set_reference: true }));
 $("btn-est-force").addEventListener("click", () => startRun("force"));
-$("btn-cancel").addEventListener("click", () => {
-  if (state && state.active_run) api("DELETE", "/api/estimations/" + state.active_run.id).catch((e) => { $("run-msg").textContent = e.message; });
+$("btn-cancel").addEventListener("click", async () => {  // the active run and every queued one: nothing starts after
+  try {
+    const queued = (await api("GET", "/api/estimations?status=queued&limit=50")).data;
+    const ids = [...queued.map((r) => r.id), ...(state && state.active_run ? [state.active_run.id] : [])];
+    await Promise.all(ids.map((id) => api("DELETE", "/api/estimations/" + id).catch(() => null)));
+    $("run-msg").textContent = ids.length ? `cancelled ${ids.length} run${ids.length > 1 ? "s" : ""}` : "nothing to cancel";
+    refreshRuns();
+  } catch (e) { $("run-msg").textContent = e.message; }
 });
 $("token").addEventListener("change", () => {
   setToken($("token").value.trim());
@@ -201,6 +231,8 @@ $("token").addEventListener("change", () => {
 });
 $("btn-sim").addEventListener("click", () => {
   const fz = parseFloat($("sim-fz").value);
+  if (!Number.isFinite(fz)) { $("run-msg").textContent = "enter the simulated load fz in N"; return; }
+  $("sim-fz").value = "";  // sent: the box shows the load in effect (its placeholder)
   api("PUT", "/api/simulation/load", { force_n: [0, 0, fz] })
     .then((r) => { $("run-msg").textContent = `simulated load now (${r.force_n.map((v) => v.toFixed(3)).join(", ")}) N`; })
     .catch((e) => { $("run-msg").textContent = "load refused: " + e.message; });
@@ -246,7 +278,11 @@ function render(s) {
   setText($("q-present"), fmt(s.joints.present_rad, DEG, 1) + " °");
   setProp($("q-stale"), "hidden", !s.joints.stale);
   setText($("s-pos"), fmt(s.platform.position_m, 1000, 2) + " mm");
-  if (!targetFilled) { ["tx", "ty", "tz"].forEach((id, k) => { $(id).value = (s.platform.position_m[k] * 1000).toFixed(1); }); targetFilled = true; }
+  ["tx", "ty", "tz"].forEach((id, k) => setProp($(id), "placeholder", (s.platform.position_m[k] * 1000).toFixed(1)));
+  if (s.simulation) setProp($("sim-fz"), "placeholder", s.simulation.force_n[2].toFixed(3));
+  document.body.classList.toggle("stopped", stopped);
+  for (const el of document.querySelectorAll(".moves")) setProp(el, "disabled", stopped);
+  setText($("stop-note"), stopped ? `${STOPPED_TEXT} (${s.stop.reason})` : "");
   setText($("s-stress"), s.model.max_stress_pa === null ? "model not solved" :
     `${(s.model.max_stress_pa / 1e9).toFixed(2)} / ${(s.model.safe_stress_pa / 1e9).toFixed(2)} GPa` + (s.model.stable === false ? " unstable" : ""));
   for (const j of joints) { j.follow(false); j.showBand(s.joints.safe_band_deg[j.i], s.joints.commanded_deg[j.i]); }
@@ -254,7 +290,11 @@ function render(s) {
   renderRun(s);
   if (s.message && s.message.startsWith("refused")) jointMessage(s.message);
   const noEst = !!s.estimators_unavailable;
-  for (const id of ["btn-est-joints", "btn-set-ref", "btn-est-force"]) setProp($(id), "disabled", noEst || stopped);
+  const tracking = !!(s.active_run && s.active_run.track);  // a run queued behind it would wait for Cancel, then start
+  for (const id of ["btn-est-joints", "btn-set-ref", "btn-est-force"]) {
+    setProp($(id), "disabled", noEst || stopped || tracking);
+    setProp($(id), "title", tracking ? "a tracking run is active: Cancel it first" : stopped ? STOPPED_TEXT : "");
+  }
   setText($("cam-msg"), s.cameras.unavailable || "");
   if (previewWorker && s.cameras.preview_seq !== previewSeq) {  // new previews: the worker fetches them now
     previewSeq = s.cameras.preview_seq;
@@ -309,32 +349,95 @@ function renderRun(s) {
 
 const plotBuf = [];  // vision estimates: [t, fx, fy, fz, sx, sy, sz]
 const streamBuf = { fused: [], currents: [] };  // the force stream, 10 per second
+const streamNote = { fused: "", currents: "" };  // why the latest point of a source carries no force information
+const PLOT_COLOURS = ["229,72,77", "48,164,108", "61,139,253"];  // fx, fy, fz
 function plotted_points() {
   const src = $("plot-source").value;
   return src === "vision" ? plotBuf : streamBuf[src];
 }
+// The force plot: fx, fy, fz against time (seconds before the latest point) with their
+// 2-sigma bands, a legend and a time axis. A source whose latest point carries no force
+// information says so over the plot.
 function drawPlot() {
   const c = $("force-plot"), g = c.getContext("2d");
-  g.clearRect(0, 0, c.width, c.height);
-  const plotBuf = plotted_points();
-  if (plotBuf.length < 1) return;
+  const dpr = window.devicePixelRatio || 1;
+  const W = Math.max(200, c.clientWidth || 360), H = Math.max(90, c.clientHeight || 120);
+  if (c.width !== Math.round(W * dpr) || c.height !== Math.round(H * dpr)) { c.width = Math.round(W * dpr); c.height = Math.round(H * dpr); }
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  g.clearRect(0, 0, W, H);
+  const src = $("plot-source").value;
+  const pts = plotted_points();
+  const L = 44, R = 6, T = 18, B = 20;  // room for the value axis, the legend and the time axis
+  g.font = "11px sans-serif"; g.textBaseline = "middle";
+  // legend
+  let lx = L;
+  ["fx", "fy", "fz"].forEach((name, j) => {
+    g.fillStyle = `rgb(${PLOT_COLOURS[j]})`; g.fillRect(lx, 5, 14, 3);
+    g.fillStyle = "#c9ced6"; g.fillText(name, lx + 17, 7); lx += 42;
+  });
+  g.fillStyle = "rgba(154,161,173,0.35)"; g.fillRect(lx, 2, 14, 10);
+  g.fillStyle = "#c9ced6"; g.fillText("± 2σ band [N]", lx + 17, 7);
+  const note = src === "vision" ? "" : streamNote[src];
+  if (pts.length < 1) {
+    g.fillStyle = "#9aa1ad"; wrapText(g, note || "no data yet", 10, T + 14, W - 20, 14, 6);
+    return;
+  }
+  const tEnd = pts[pts.length - 1][0];
+  const span = Math.max(10, tEnd - pts[0][0]);
   let lo = -0.05, hi = 0.05;
-  for (const p of plotBuf) for (let j = 1; j <= 3; j++) { lo = Math.min(lo, p[j] - 2 * p[j + 3]); hi = Math.max(hi, p[j] + 2 * p[j + 3]); }
-  const x = (k) => plotBuf.length < 2 ? c.width / 2 : 4 + (c.width - 8) * k / (plotBuf.length - 1);
-  const y = (v) => c.height - 4 - (c.height - 8) * (v - lo) / (hi - lo);
-  g.strokeStyle = "#444"; g.beginPath(); g.moveTo(0, y(0)); g.lineTo(c.width, y(0)); g.stroke();
-  ["229,72,77", "48,164,108", "61,139,253"].forEach((rgb, j) => {
+  for (const p of pts) for (let j = 1; j <= 3; j++) { lo = Math.min(lo, p[j] - 2 * p[j + 3]); hi = Math.max(hi, p[j] + 2 * p[j + 3]); }
+  const x = (t) => L + (W - L - R) * (1 - (tEnd - t) / span);
+  const y = (v) => H - B - (H - T - B) * (v - lo) / (hi - lo);
+  // axes: value (lo, 0, hi) and time (seconds before the latest point)
+  g.strokeStyle = "#2f3540"; g.lineWidth = 1; g.fillStyle = "#9aa1ad"; g.textAlign = "right";
+  for (const v of [lo, 0, hi]) {
+    g.beginPath(); g.moveTo(L, y(v)); g.lineTo(W - R, y(v)); g.stroke();
+    g.fillText(v.toFixed(Math.abs(hi - lo) < 0.5 ? 3 : 2), L - 4, y(v));
+  }
+  const step = [1, 2, 5, 10, 20, 30, 60, 120, 300].find((s) => span / s <= 6) || 600;
+  g.textAlign = "center"; g.textBaseline = "top";
+  for (let s = 0; s <= span + 1e-9; s += step) {
+    const xs = x(tEnd - s);
+    g.beginPath(); g.moveTo(xs, H - B); g.lineTo(xs, H - B + 4); g.stroke();
+    g.fillText(s === 0 ? "now" : `-${s} s`, Math.min(W - R - 12, Math.max(L + 10, xs)), H - B + 5);
+  }
+  g.textAlign = "left"; g.textBaseline = "middle";
+  PLOT_COLOURS.forEach((rgb, j) => {
     g.fillStyle = `rgba(${rgb},0.22)`; g.beginPath();  // the 2-sigma band
-    plotBuf.forEach((p, k) => { const v = y(p[j + 1] + 2 * p[j + 4]); if (k) g.lineTo(x(k), v); else g.moveTo(x(k), v); });
-    for (let k = plotBuf.length - 1; k >= 0; k--) g.lineTo(x(k), y(plotBuf[k][j + 1] - 2 * plotBuf[k][j + 4]));
+    pts.forEach((p, k) => { const v = y(p[j + 1] + 2 * p[j + 4]); if (k) g.lineTo(x(p[0]), v); else g.moveTo(x(p[0]), v); });
+    for (let k = pts.length - 1; k >= 0; k--) g.lineTo(x(pts[k][0]), y(pts[k][j + 1] - 2 * pts[k][j + 4]));
     g.closePath(); g.fill();
     g.strokeStyle = `rgb(${rgb})`; g.lineWidth = 2; g.beginPath();
-    plotBuf.forEach((p, k) => { if (k) g.lineTo(x(k), y(p[j + 1])); else g.moveTo(x(k), y(p[j + 1])); });
+    pts.forEach((p, k) => { if (k) g.lineTo(x(p[0]), y(p[j + 1])); else g.moveTo(x(p[0]), y(p[j + 1])); });
     g.stroke();
   });
-  g.fillStyle = "#9aa1ad"; g.font = "11px sans-serif"; g.fillText(`${$("plot-source").value}: fx fy fz [N] ± 2σ, ${hi.toFixed(2)} .. ${lo.toFixed(2)}`, 6, 12);
+  if (note) { g.fillStyle = "#f5a524"; wrapText(g, note, L + 4, T + 8, W - L - R - 8, 13, 2); }
+}
+function wrapText(g, text, x, y, maxW, lineH, maxLines) {  // canvas text in lines of maxW px at most
+  const words = text.split(" ");
+  let line = "", n = 0;
+  for (let k = 0; k < words.length; k++) {
+    const next = line ? line + " " + words[k] : words[k];
+    if (g.measureText(next).width > maxW && line) {
+      if (n === maxLines - 1) { g.fillText(line + " …", x, y + n * lineH); return; }
+      g.fillText(line, x, y + n * lineH); n++; line = words[k];
+    } else line = next;
+  }
+  if (line) g.fillText(line, x, y + n * lineH);
 }
 $("plot-source").addEventListener("change", drawPlot);
+// What the page says of the fused force: a number only where the band is narrower than the
+// force (the stream's verdict, model.fusion.force_verdict); else "no force information", and
+// the vision estimate it rests on when there is a recent one.
+function forceNote(m) {
+  const f = m.fused, n = Math.hypot(...f.force_n);
+  const used = m.sources.length ? m.sources.join(" + ") : "no new measurement";
+  const age = m.vision_age_s !== null ? `, vision ${m.vision_age_s.toFixed(1)} s old` : "";
+  if (m.information.force) return `fused |F| ${n.toFixed(3)} N, (${pm(f.force_n, f.sd_n, 1, 3)}) N (${used}${age})`;
+  const v = m.vision;
+  const vis = v && v.accepted && v.age_s < 5 ? `; vision estimate (${pm(v.force_n, v.sd_n, 1, 3)}) N, ${v.age_s.toFixed(1)} s old` : "";
+  return "no force information" + vis;
+}
 function connectForceStream() {  // vision, currents and their fusion (the haptic master's stream, decimated)
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   // the token, when one is needed, travels in the page's cookie (never in a URL)
@@ -342,15 +445,20 @@ function connectForceStream() {  // vision, currents and their fusion (the hapti
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
     const t = m.wall_time || Date.now() / 1000;
-    for (const src of ["fused", "currents"]) {
-      const b = m[src];
-      if (!b) continue;
-      streamBuf[src].push([t, ...b.force_n, ...b.sd_n]);
-      if (streamBuf[src].length > 300) streamBuf[src].shift();
-    }
-    const used = m.sources.length ? m.sources.join(" + ") : "held";
-    $("fusion-note").textContent = `fused |F| ${Math.hypot(...m.fused.force_n).toFixed(3)} N (${used}` +
-      (m.vision_age_s !== null ? `, vision ${m.vision_age_s.toFixed(1)} s old)` : ")");
+    streamBuf.fused.push([t, ...m.fused.force_n, ...m.fused.sd_n]);
+    streamNote.fused = m.information.force ? "" : "no force information";
+    const cur = m.currents;
+    if (cur && cur.informative) { streamBuf.currents.push([t, ...cur.force_n, ...cur.sd_n]); streamNote.currents = ""; }
+    else streamNote.currents = "no force information: " + (cur ? cur.reason : "the model has no equilibrium here");
+    for (const src of ["fused", "currents"]) if (streamBuf[src].length > 300) streamBuf[src].shift();
+    setText($("fusion-note"), forceNote(m));
+    setProp($("fusion-note"), "title", m.information.reason);
+    $("fusion-note").classList.toggle("no-info", !m.information.force);
+    const sm = m.servo_model;
+    setText($("servo-note"), sm.calibrated ? `servo model calibrated (${sm.source})` : "servo model uncalibrated: currents not used");
+    setProp($("servo-note"), "title", sm.calibrated ? "" : "the datasheet's servo constants: the currents carry no force " +
+      "information at these loads (run trirod calibrate servos, then trirod serve --servo-calibration FILE)");
+    setProp($("servo-note"), "className", "muted " + (sm.calibrated ? "" : "warn-text"));
     if ($("plot-source").value !== "vision") drawPlot();
   };
   ws.onclose = () => setTimeout(connectForceStream, 2000);
@@ -501,6 +609,6 @@ async function main() {
   refreshRuns();
   if (!health.replay) loadRecordings();
   const sim = await api("GET", "/api/simulation");
-  if (sim.simulated && !health.replay) { $("sim-row").hidden = false; $("sim-fz").value = sim.force_n[2].toFixed(3); }
+  if (sim.simulated && !health.replay) $("sim-row").hidden = false;  // its value follows the state (render)
 }
 main().catch((e) => { $("pill-mode").textContent = "error: " + e.message; $("pill-mode").className = "pill bad"; });

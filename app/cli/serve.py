@@ -74,7 +74,6 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from app.dashboard.main import create_app
     from app.dashboard.setup import build_setup, check_store
 
     settings = settings_from_args(args)
@@ -92,6 +91,8 @@ def _run(args: argparse.Namespace) -> int:
         reads = "state-changing requests need the token" if settings.anonymous_read else \
             "every request but the page and /api/health needs the token"
         print(f"trirod serve: not on loopback: {reads}", flush=True)
+    from app.dashboard.main import create_app  # the web stack only once the setup is good
+
     run_uvicorn(create_app(settings, setup=setup), settings, args.log_level)
     return 0
 

@@ -30,7 +30,7 @@ from app.version import package_version
 from . import viser_proxy
 from .access import SAFE_METHODS, AccessGuard, AccessRule
 from .api.routes import calibration, cameras, estimations, force, health, joints, platform, simulation, state, stop
-from .api.routes import camera_calibration, model_calibration, recordings, replay
+from .api.routes import asyncapi, camera_calibration, model_calibration, recordings, replay
 from .calibration import CalibrationService
 from .calibration_sessions import CalibrationSessions
 from .force import ForceStream
@@ -82,8 +82,10 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         motion = MotionService(hub, built.robot, rate_hz=settings.control_rate_hz,
                                max_joint_speed=settings.max_joint_speed, path_step=settings.path_check_step)
         hub.publish(motion.initial_part())
-        force_stream = ForceStream(hub, built.config, _servo_calibration(settings))
+        force_stream = ForceStream(hub, built.config, _servo_calibration(settings),
+                                   control_rate_hz=settings.control_rate_hz)
         motion.on_reading.append(force_stream.on_reading)
+        motion.full_rate_wanted = force_stream.has_subscribers
         previews = PreviewService(hub, built.cameras, rate_hz=settings.camera_rate_hz,
                                   preview_width=settings.preview_width)
         hub.set_cameras_unavailable(previews.unavailable)
@@ -152,6 +154,8 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         title="TriRod dashboard API",
         version=package_version(),
         summary="Joints, state, estimations, cameras and calibration of a TriRod (SI units).",
+        description="The WebSockets (the state, the force stream, the 3-D view) are described in AsyncAPI at "
+                    "[/asyncapi.json](/asyncapi.json).",
         lifespan=lifespan,
     )
     app.state.settings = settings
@@ -172,7 +176,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     _install_error_handlers(app)
     for module in (health, state, joints, platform, estimations, cameras, calibration, stop, simulation, force):
         app.include_router(module.router)
-    for module in (camera_calibration, model_calibration, recordings, replay):
+    for module in (camera_calibration, model_calibration, recordings, replay, asyncapi):
         app.include_router(module.router)
     app.include_router(proxy)
 
@@ -211,14 +215,19 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        extra = {}
+        if isinstance(exc.detail, dict) and isinstance(exc.detail.get("detail"), str):  # a refusal naming a point
+            extra = {"nearest_m": exc.detail["nearest_m"]} if "nearest_m" in exc.detail else {}
+            detail = exc.detail["detail"]
+        else:
+            detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         headers = dict(exc.headers or {})
         if exc.status_code == 400:  # a body FastAPI could not parse (not JSON, not UTF-8): invalid input
             return JSONResponse({"detail": f"the request body is not valid JSON ({detail})", "errors": []},
                                 status_code=422)
         if exc.status_code == 405:  # every method of the path (Starlette names the first route's only)
             headers["Allow"] = ", ".join(_allowed_methods(request))
-        return JSONResponse({"detail": detail, "errors": []}, status_code=exc.status_code, headers=headers)
+        return JSONResponse({"detail": detail, "errors": [], **extra}, status_code=exc.status_code, headers=headers)
 
 
 def _publish_what_is_enforced(app: FastAPI, settings: Settings) -> None:

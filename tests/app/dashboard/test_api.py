@@ -53,6 +53,15 @@ def test_what_the_state_routes_send_validates_against_the_published_schema(clien
         state.validate(json.loads(ws.receive_text()))
 
 
+def test_the_sse_operation_declares_a_text_stream_and_names_its_events(client):
+    op = client.get("/openapi.json").json()["paths"]["/api/state/stream"]["get"]["responses"]["200"]
+    assert set(op["content"]) == {"text/event-stream"}  # no JSON object schema on a text stream
+    assert op["content"]["text/event-stream"]["schema"]["type"] == "string"
+    assert "StatePublic" in op["description"]
+    with client.stream("GET", "/api/state/stream", params={"limit": 1}) as r:
+        assert r.headers["content-type"].startswith("text/event-stream")
+
+
 def test_the_stream_resumes_after_the_last_event_id(client):
     seq = client.get("/api/state").json()["seq"]
     with client.stream("GET", "/api/state/stream", params={"limit": 2, "rate_hz": 50, "on_change": True},
@@ -319,11 +328,16 @@ def test_a_tracking_run_starts_each_frame_from_the_servos_and_can_be_cancelled(h
              what="three tracked estimates")
     est = home.get("/api/state").json()["estimates"]["joints"]
     assert est["reliable"] and est["tracking"] == "measured", est  # the servos' joints at the capture, and the offset
+    # a second tracking run (a second tap) would wait behind the endless one and start on Cancel: refused
+    second = home.post("/api/estimations", json={"kind": "force", "options": {"track": True, "tare": False}})
+    assert second.status_code == 409 and "cancel it first" in second.json()["detail"], second.text
     r = home.delete(f"/api/estimations/{run_id}")
     assert r.status_code == 200
     run = wait_run(home, run_id, 60)
     assert run["status"] == "cancelled" and run["message"] == "cancelled" and run["result"] is not None
     assert home.delete(f"/api/estimations/{run_id}").status_code == 409
+    time.sleep(0.5)
+    assert home.get("/api/state").json()["active_run"] is None  # nothing started after the cancel
 
 
 def test_a_tared_force_tracking_run_refines_frame_by_frame(home):
@@ -418,8 +432,12 @@ def test_a_point_out_of_reach_is_refused_with_the_nearest_safe_point(home):
     r = home.put("/api/platform", json={"target_m": [0.0, 0.0, 0.200], "path": "joints"})
     assert r.status_code == 409 and "nearest" in r.json()["detail"], r.text
     r = home.put("/api/platform", json={"target_m": [0.0, 0.0, 0.200]})
-    assert r.status_code == 409 and "refused" in r.json()["detail"]
+    assert r.status_code == 409 and "out of reach" in r.json()["detail"], r.text
+    nearest = r.json()["nearest_m"]  # the point offered, in the error body
+    assert nearest[2] == pytest.approx(0.16168, abs=1e-4) and abs(nearest[0]) < 1e-6
     assert home.get("/api/state").json()["joints"]["commanded_deg"] == pytest.approx([0, 0, 0], abs=1e-6)
+    r = home.put("/api/platform", json={"target_m": nearest})  # one request to go there
+    assert r.status_code == 200, r.text
     for bad in ({"target_m": [0, 0]}, {"target_m": ["0", 0, 0.1]}, {"target_m": [0, 0, 0.1], "path": "curve"},
                 {"target_m": [0, 0, 0.1], "force_n": [0, 0, -5]}):
         assert home.put("/api/platform", json=bad).status_code == 422, bad
@@ -458,6 +476,42 @@ def test_a_preview_the_client_has_is_not_sent_again(home):
     assert r.status_code == 200 and abs(float(r.headers["x-frame-time"]) - time.time()) < 60
     again = home.get("/api/cameras/0/frame.jpg", headers={"If-None-Match": r.headers["etag"]})
     assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == r.headers["etag"]
+
+
+def test_at_rest_with_no_subscriber_the_servos_are_read_at_the_idle_rate(home):
+    """Nothing to compute when nothing changes: at rest the control loop reads 20 times a second
+    (a fault is still seen within 0.05 s), every reading again once a force stream client connects."""
+    from app.dashboard.motion import IDLE_RATE_HZ
+
+    motion = home.app.state.motion
+    stamps: list[float] = []
+    motion.on_reading.append(lambda reading, _part: stamps.append(reading.timestamp))
+    try:
+        time.sleep(0.5)
+        stamps.clear()
+        time.sleep(2.0)
+        idle = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+        assert 0.6 * IDLE_RATE_HZ < idle < 1.3 * IDLE_RATE_HZ, idle
+        state = home.get("/api/state").json()
+        with home.websocket_connect("/api/force/ws") as ws:
+            ws.receive_text()
+            stamps.clear()
+            msgs = [json.loads(ws.receive_text()) for _ in range(40)]
+        full = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+        assert full > 1.5 * max(idle, IDLE_RATE_HZ), (full, idle)  # 100 Hz nominally, on a loaded machine fewer
+        assert np.all(np.diff([m["seq"] for m in msgs]) == 1)  # and every reading sent
+        assert state["joints"]["read_age_s"] < 2.0 / IDLE_RATE_HZ + 0.1
+    finally:
+        motion.on_reading.pop()
+
+
+def test_read_age_is_the_age_of_the_servo_reading_at_rest(home):
+    time.sleep(1.5)  # at rest: no new state is published, the servos are read all the while
+    ages = [home.get("/api/state").json()["joints"]["read_age_s"] for _ in range(3)]
+    assert max(ages) < 0.25, ages
+    with home.stream("GET", "/api/state/stream?limit=1") as r:
+        line = next(x for x in r.iter_lines() if x.startswith("data:"))
+    assert json.loads(line[5:])["joints"]["read_age_s"] < 0.25
 
 
 def test_the_force_stream_sends_the_fused_force_at_the_control_rate(home):
@@ -527,3 +581,61 @@ def test_a_new_calibration_makes_the_reference_stale(home):
     assert home.get("/api/state").json()["reference"]["stale"] is True
     r = home.post("/api/estimations", json={"kind": "force"})
     assert r.status_code == 409 and "calibration changed" in r.json()["detail"]
+
+
+# --- these leave an unloaded reference behind: last in the module ---------------------------
+def test_the_docs_request_examples_are_valid_requests(home):
+    """/docs prefills POST /api/estimations with the first example: each answers 201 in order."""
+    op = home.get("/openapi.json").json()["paths"]["/api/estimations"]["post"]
+    examples = op["requestBody"]["content"]["application/json"]["examples"]
+    assert list(examples)[0] == "joints"
+    assert home.put("/api/joints", json={"q_deg": list(SAFE_Q_DEG)}).status_code == 200
+    wait_for(lambda: near(present_deg(home), SAFE_Q_DEG), 15, what="the robot at the pose")
+    for name, ex in examples.items():
+        r = home.post("/api/estimations", json=ex["value"])
+        assert r.status_code == 201, (name, r.text)
+        run = wait_run(home, r.json()["id"], 90) if name != "tracking" else None
+        assert run is None or run["status"] == "done", (name, run)
+    home.delete(f"/api/estimations/{r.json()['id']}")
+    wait_for(lambda: home.get("/api/state").json()["active_run"] is None, 30, what="the tracking run cancelled")
+
+
+def test_a_full_queue_answers_429_with_retry_after(home):
+    from app.dashboard.runs import MAX_QUEUED
+
+    first = home.post("/api/estimations", json={"kind": "force", "options": {"track": True, "tare": False}})
+    assert first.status_code == 201
+    ids = [first.json()["id"]]
+    try:
+        for _ in range(MAX_QUEUED):
+            r = home.post("/api/estimations", json={"kind": "joints"})
+            if r.status_code == 201:
+                ids.append(r.json()["id"])
+        r = home.post("/api/estimations", json={"kind": "joints"})
+        assert r.status_code == 429 and int(r.headers["Retry-After"]) >= 1, (r.status_code, r.headers)
+        doc = home.get("/openapi.json").json()["paths"]["/api/estimations"]["post"]["responses"]["429"]
+        assert "Retry-After" in doc["headers"]
+    finally:
+        for i in reversed(ids):
+            home.delete(f"/api/estimations/{i}")
+    wait_for(lambda: home.get("/api/state").json()["active_run"] is None, 30, what="every run cancelled")
+
+
+def test_the_websockets_are_described_in_asyncapi_beside_the_openapi(home):
+    doc = home.get("/asyncapi.json").json()
+    assert doc["asyncapi"].startswith("3.") and doc["info"]["version"] == home.get("/openapi.json").json()["info"]["version"]
+    assert doc["info"]["version"] == home.get("/api/health").json()["version"]
+    from starlette.routing import WebSocketRoute
+
+    app_ws = {r.path for r in home.app.routes if isinstance(r, WebSocketRoute) and "{" not in r.path}
+    documented = {c["address"] for c in doc["channels"].values()}
+    assert app_ws - {"/viser"} <= documented, (app_ws, documented)
+    # the payload schemas are the messages' own: a received message of each stream validates
+
+    def validator(name):
+        return jsonschema.Draft202012Validator({"$ref": f"#/components/schemas/{name}", "components": doc["components"]})
+
+    with home.websocket_connect("/api/force/ws") as ws:
+        validator("ForceMessage").validate(json.loads(ws.receive_text()))
+    with home.websocket_connect("/api/state/ws") as ws:
+        validator("StatePublic").validate(json.loads(ws.receive_text()))
