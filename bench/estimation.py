@@ -187,6 +187,9 @@ def run_seed(seed: int, *, quick: bool, log) -> dict[str, Any]:
                 joints[m]["times"].append(est.time_s)
                 joints[m]["solves"].append(est.n_solves)
                 joints[m]["unreliable"] += int(not est.reliable)
+                if not est.reliable:
+                    joints[m].setdefault("unreliable_messages", []).append(est.message[:200])
+                    log(f"  seed {seed} trajectory {ti + 1} step {k} {m}: unreliable: {est.message[:160]}")
                 if est.covariance is not None:
                     sd = np.degrees(np.sqrt(np.diag(est.covariance)))
                     joints[m]["covered"].extend((np.abs(err) <= 1.96 * sd).tolist())

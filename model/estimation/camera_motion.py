@@ -35,6 +35,10 @@ clean twin; a knock of 0.2 deg is measured as 0.14 to 0.19 deg, at 40 to 130 sig
 UNCALIBRATED_MOVED_ANGLE_RAD = math.radians(0.35)
 """The same threshold for a model not calibrated with its cameras: the design spread's own
 errors (joint offsets, attachments, camera poses) look like motions of 0.06 to 0.3 deg."""
+MOVED_MODEL_SIGMAS = 4.0
+"""With the model's covariance: a camera's motion beyond this many standard deviations of the
+pixel noise and the model's errors together (its calibrated camera pose among them) moved.
+Without it (``model_covariance=False``) the thresholds below decide."""
 MOVED_FIT_PX = 0.45
 """An uncalibrated model's apparent motion counts only when the model fits the images once
 it is freed (RMS below this [px]): the design spread's own errors show apparent motions of
@@ -44,7 +48,9 @@ MOVED_SHIFT_PX = 1.0
 """Between a reference and a measurement, a camera whose room moved by more than this [px]."""
 
 
-def camera_motion_test(fit: geo.FitResult, obs: Observation, config: RobotConfig, huber_px: float) -> list[dict] | None:
+def camera_motion_test(fit: geo.FitResult, obs: Observation, config: RobotConfig, huber_px: float, *,
+                       shifts: np.ndarray | None = None, uncertainty=None,
+                       model_covariance: list | None = None) -> list[dict] | None:
     """Whether a camera moved after its calibration: from the fit, one robust Gauss-Newton step
     over the joints and, per camera, a rigid motion of its image (a shift du, dv [px] and a
     roll about the principal point [rad]: what a knock that turns a camera by a small angle
@@ -52,7 +58,13 @@ def camera_motion_test(fit: geo.FitResult, obs: Observation, config: RobotConfig
     consistently; a camera's own motion moves everything it sees by one rigid motion and
     nothing in the others, so the two separate. Per camera: its motion as an angle [rad]
     (the shift over the focal length, and the roll), and the motion's size in units of its
-    standard deviation. None when it cannot be computed (too few nodes)."""
+    standard deviation from the pixel noise (``sigmas``) and, given the residuals' derivatives
+    with respect to the model's parameters (``shifts`` (N, P), as the model covariance of the
+    joints uses them) and their ``uncertainty``, or that part already worked out
+    (``model_covariance``, per camera 3 x 3: a tracker's), from both (``sigmas_with_model``):
+    a model's own errors (its camera poses among them, as the calibration left them) move
+    the estimate as a knock would, and only a motion beyond them is evidence of one.
+    None when it cannot be computed (too few nodes)."""
     fr = fit.residuals
     if fit.eq is None or fr is None or fr.J is None or len(obs.views) < 2:
         return None
@@ -99,6 +111,10 @@ def camera_motion_test(fit: geo.FitResult, obs: Observation, config: RobotConfig
         step_q = np.zeros(3)
     rms_q = float(np.sqrt(np.mean((rr + Jq @ step_q) ** 2)))
     rms_m = float(np.sqrt(np.mean(res**2)))
+    if model_covariance is None and shifts is not None and uncertainty is not None:
+        G = Hinv @ ((J * w[:, None]).T @ shifts[ok])  # how the step follows the model's errors
+        full = G @ uncertainty.covariance @ G.T
+        model_covariance = [full[3 + 3 * ci: 6 + 3 * ci, 3 + 3 * ci: 6 + 3 * ci] for ci in range(n_c)]
     out = []
     for ci, view in enumerate(obs.views):
         m = step[3 + 3 * ci: 6 + 3 * ci]
@@ -108,9 +124,17 @@ def camera_motion_test(fit: geo.FitResult, obs: Observation, config: RobotConfig
         except np.linalg.LinAlgError:
             z = 0.0
         f = view.camera.fx
-        out.append({"camera": view.camera.name, "shift_px": m[:2].tolist(), "roll_rad": float(m[2]),
-                    "angle_rad": float(max(np.hypot(m[0], m[1]) / f, abs(m[2]))), "sigmas": z,
-                    "rms_joints_px": rms_q, "rms_with_motion_px": rms_m})
+        item = {"camera": view.camera.name, "shift_px": m[:2].tolist(), "roll_rad": float(m[2]),
+                "angle_rad": float(max(np.hypot(m[0], m[1]) / f, abs(m[2]))), "sigmas": z,
+                "rms_joints_px": rms_q, "rms_with_motion_px": rms_m}
+        if model_covariance is not None:
+            mc = np.asarray(model_covariance[ci], float)
+            try:
+                item["sigmas_with_model"] = float(np.sqrt(m @ np.linalg.solve(cov + mc, m)))
+            except np.linalg.LinAlgError:
+                item["sigmas_with_model"] = 0.0
+            item["model_covariance"] = mc
+        out.append(item)
     return out
 
 
@@ -121,8 +145,12 @@ def moved_cameras(motion: list[dict] | None, *, calibrated: bool = True) -> list
     were calibrated together (else :data:`UNCALIBRATED_MOVED_ANGLE_RAD`)."""
     if not motion:
         return []
-    limit = MOVED_ANGLE_RAD if calibrated else UNCALIBRATED_MOVED_ANGLE_RAD
     top = max(motion, key=lambda m: m["angle_rad"])
+    if all("sigmas_with_model" in m for m in motion):
+        # the model's own errors weighed in: a motion beyond them and beyond the angle
+        hit = [m for m in motion if m["angle_rad"] > MOVED_ANGLE_RAD and m["sigmas_with_model"] > MOVED_MODEL_SIGMAS]
+        return [m for m in hit if m["angle_rad"] >= 0.7 * top["angle_rad"]]
+    limit = MOVED_ANGLE_RAD if calibrated else UNCALIBRATED_MOVED_ANGLE_RAD
     if top["angle_rad"] <= limit or top["sigmas"] <= MOVED_SIGMAS:
         return []
     if not calibrated and top["rms_with_motion_px"] >= MOVED_FIT_PX:
@@ -139,6 +167,10 @@ def apparent_motion_note(motion: list[dict] | None, *, calibrated: bool = True) 
     top = max(motion, key=lambda m: m["angle_rad"])
     if top["angle_rad"] <= MOVED_ANGLE_RAD or top["sigmas"] <= MOVED_SIGMAS:
         return None
+    if "sigmas_with_model" in top:
+        return (f"camera {top['camera']!r}: its image sits {math.degrees(top['angle_rad']):.2f} deg off the model, "
+                f"within what the model's own errors can do ({top['sigmas_with_model']:.1f} sd): if a camera was "
+                "knocked, register it; a calibration of the model and cameras narrows what can be told")
     return (f"camera {top['camera']!r}: its image sits {math.degrees(top['angle_rad']):.2f} deg off the model "
             f"({top['rms_with_motion_px']:.2f} px left with it freed): the camera moved, or the model and cameras "
             "are not calibrated together (trirod calibrate model)")

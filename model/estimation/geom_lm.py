@@ -298,7 +298,37 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
     except geo.Stopped:
         raise Cancelled("joint estimation stopped on request") from None
     reasons, notes = _reliability(fit, obs, opts, absolute=True)
-    motion = camera_motion_test(fit, obs, config, opts.huber_px) if opts.check_camera_motion else None
+    q = np.asarray(fit.x, float)
+    cov_noise = fit.covariance
+    cov, tol, gain, motion_model = cov_noise, None, None, None
+    u = uncertainty(config, obs.cameras, opts) if opts.model_covariance else None
+    S = None
+    if u is not None and cov_noise is not None and fit.residuals is not None:
+        if tolerance is not None and np.max(np.abs(tolerance[0] - q)) < math.radians(2.0):
+            # the tracker's, from a nearby configuration
+            tol, gain = tolerance[1], tolerance[2]
+            motion_model = tolerance[3] if len(tolerance) > 3 else None
+        else:
+            gain, S = _model_gain(config, obs, fit, opts.huber_px, len(u.parameters), geo.JOINT_SAMPLING,
+                                  with_shifts=True)
+            tol = None if gain is None else unc.propagate(gain, u)
+        if tol is not None:
+            # the pixel noise's own covariance: the misfit (smooth along the rods: edge biases,
+            # the model's mismatch) is what the model's covariance carries for the joints. With
+            # the misfit's AR(1)-inflated covariance added too, the calibrated joints' 95 %
+            # intervals covered 0.98 to 0.99 on the twin (sd 1.4x the error); with the pixel
+            # noise alone, 0.97. (An untared force keeps the misfit's: without it 0.90.)
+            if fit.covariance_pixel is not None:
+                cov_noise = fit.covariance_pixel
+            elif fit.covariance_noise is not None:
+                cov_noise = fit.covariance_noise
+            cov = cov_noise + tol
+    motion = None
+    if opts.check_camera_motion:
+        motion = camera_motion_test(fit, obs, config, opts.huber_px, shifts=S, uncertainty=u,
+                                    model_covariance=motion_model)
+        if motion is not None and motion_model is None and all("model_covariance" in m for m in motion):
+            motion_model = [m["model_covariance"] for m in motion]
     calibrated = opts.calibrated if opts.calibrated is not None else (
         opts.model_uncertainty is not None or config.calibrated)
     for m in moved_cameras(motion, calibrated=calibrated):
@@ -314,27 +344,6 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
         reasons.append(f"the rods look loaded: a force of {np.round(f, 3).tolist()} N (|f| {np.linalg.norm(f):.2f} N) "
                        f"explains them (RMS {fit.rms_px:.2f} -> {load['rms_px']:.2f} px); joints are estimated "
                        "on the unloaded robot")
-    q = np.asarray(fit.x, float)
-    cov_noise = fit.covariance
-    cov, tol, gain = cov_noise, None, None
-    if opts.model_covariance and cov_noise is not None and fit.residuals is not None:
-        u = uncertainty(config, obs.cameras, opts)
-        if tolerance is not None and np.max(np.abs(tolerance[0] - q)) < math.radians(2.0):
-            tol, gain = tolerance[1], tolerance[2]  # the tracker's, from a nearby configuration
-        else:
-            gain = _model_gain(config, obs, fit, opts.huber_px, len(u.parameters), geo.JOINT_SAMPLING)
-            tol = None if gain is None else unc.propagate(gain, u)
-        if tol is not None:
-            # the pixel noise's own covariance: the misfit (smooth along the rods: edge biases,
-            # the model's mismatch) is what the model's covariance carries for the joints. With
-            # the misfit's AR(1)-inflated covariance added too, the calibrated joints' 95 %
-            # intervals covered 0.98 to 0.99 on the twin (sd 1.4x the error); with the pixel
-            # noise alone, 0.97. (An untared force keeps the misfit's: without it 0.90.)
-            if fit.covariance_pixel is not None:
-                cov_noise = fit.covariance_pixel
-            elif fit.covariance_noise is not None:
-                cov_noise = fit.covariance_noise
-            cov = cov_noise + tol
     return JointEstimate(
         q=q, converged=fit.success, reliable=not reasons, message="; ".join(reasons) or "ok", reasons=tuple(reasons),
         notes=tuple(notes),
@@ -343,7 +352,7 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
         tare={"obs": obs, "cache": {}},
         details={"stages": fit.stages, "nodes": fit.selection.counts if fit.selection else {},
                  "inflation": fit.inflation, "coverage": fit.coverage,
-                 "tolerance": None if tol is None else (q, tol, gain), "load_test": load,
+                 "tolerance": None if tol is None else (q, tol, gain, motion_model), "load_test": load,
                  "camera_motion": motion,
                  "blur_sigmas": fit.residuals.sigmas if fit.residuals is not None else None,
                  "covariance_noise": cov_noise, "covariance_model": tol, "model_gain": gain},
@@ -364,7 +373,8 @@ def _huber_weights(r: np.ndarray, huber_px: float) -> np.ndarray:
 
 
 def _model_gain(config: RobotConfig, obs: Observation, fit: geo.FitResult, huber_px: float, n_params: int,
-                sampling: geo.Sampling, shifts: list[np.ndarray] | None = None) -> np.ndarray | None:
+                sampling: geo.Sampling, shifts: list[np.ndarray] | None = None, *,
+                with_shifts: bool = False):
     """The model gain (n_free, n_params) of a geometric fit (:func:`.uncertainty.model_gain`):
     how its estimate follows errors of the model's parameters; None if it cannot be had.
 
@@ -386,9 +396,10 @@ def _model_gain(config: RobotConfig, obs: Observation, fit: geo.FitResult, huber
                         for v, d in zip(obs.views, shifts)])
     ok = fr.ok
     try:
-        return unc.model_gain(fr.J[ok], _huber_weights(fr.r[ok], huber_px), S[ok])
+        gain = unc.model_gain(fr.J[ok], _huber_weights(fr.r[ok], huber_px), S[ok])
     except np.linalg.LinAlgError:
-        return None
+        gain = None
+    return (gain, S) if with_shifts else gain
 
 
 def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *, z_only: bool,
