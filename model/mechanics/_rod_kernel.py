@@ -165,6 +165,74 @@ def integrate(y0, T0, length, kse_inv, kbt_inv, f, Y, TT):
 
 
 @nb.njit(**_NB)
+def _rhs_state(y, kse_inv, kbt_inv, f, dy):
+    """Write dy = F(y) only (the residual-only path: no tangent, no loop over columns)."""
+    n0 = y[12]
+    n1 = y[13]
+    n2 = y[14]
+    v0 = kse_inv[0] * (y[3] * n0 + y[6] * n1 + y[9] * n2)
+    v1 = kse_inv[1] * (y[4] * n0 + y[7] * n1 + y[10] * n2)
+    v2 = 1.0 + kse_inv[2] * (y[5] * n0 + y[8] * n1 + y[11] * n2)
+    u0 = kbt_inv[0] * (y[3] * y[15] + y[6] * y[16] + y[9] * y[17])
+    u1 = kbt_inv[1] * (y[4] * y[15] + y[7] * y[16] + y[10] * y[17])
+    u2 = kbt_inv[2] * (y[5] * y[15] + y[8] * y[16] + y[11] * y[17])
+    dp0 = y[3] * v0 + y[4] * v1 + y[5] * v2
+    dp1 = y[6] * v0 + y[7] * v1 + y[8] * v2
+    dp2 = y[9] * v0 + y[10] * v1 + y[11] * v2
+    dy[0] = dp0
+    dy[1] = dp1
+    dy[2] = dp2
+    dy[3] = y[4] * u2 - y[5] * u1
+    dy[4] = y[5] * u0 - y[3] * u2
+    dy[5] = y[3] * u1 - y[4] * u0
+    dy[6] = y[7] * u2 - y[8] * u1
+    dy[7] = y[8] * u0 - y[6] * u2
+    dy[8] = y[6] * u1 - y[7] * u0
+    dy[9] = y[10] * u2 - y[11] * u1
+    dy[10] = y[11] * u0 - y[9] * u2
+    dy[11] = y[9] * u1 - y[10] * u0
+    dy[12] = -f[0]
+    dy[13] = -f[1]
+    dy[14] = -f[2]
+    dy[15] = -(dp1 * n2 - dp2 * n1)
+    dy[16] = -(dp2 * n0 - dp0 * n2)
+    dy[17] = -(dp0 * n1 - dp1 * n0)
+
+
+@nb.njit(**_NB)
+def integrate_state(length, kse_inv, kbt_inv, f, Y, S):
+    """RK4 of the state alone from Y[0] (set by the caller) to Y[-1]; S (5, 18) is scratch.
+
+    The same arithmetic as :func:`integrate` without the tangent, in place on the node rows
+    (no allocation: a warm solve calls it a few times per solve).
+    """
+    n_steps = Y.shape[0] - 1
+    h = length / n_steps
+    hh = 0.5 * h
+    h6 = h / 6.0
+    yt = S[0]
+    k1 = S[1]
+    k2 = S[2]
+    k3 = S[3]
+    k4 = S[4]
+    for step in range(n_steps):
+        y = Y[step]
+        _rhs_state(y, kse_inv, kbt_inv, f, k1)
+        for i in range(18):
+            yt[i] = y[i] + hh * k1[i]
+        _rhs_state(yt, kse_inv, kbt_inv, f, k2)
+        for i in range(18):
+            yt[i] = y[i] + hh * k2[i]
+        _rhs_state(yt, kse_inv, kbt_inv, f, k3)
+        for i in range(18):
+            yt[i] = y[i] + h * k3[i]
+        _rhs_state(yt, kse_inv, kbt_inv, f, k4)
+        yn = Y[step + 1]
+        for i in range(18):
+            yn[i] = y[i] + h6 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@nb.njit(**_NB)
 def _matmul3(A, B, out):
     """out = A @ B for 3x3 matrices (no BLAS call: it costs more than the product)."""
     for a in range(3):
@@ -251,6 +319,7 @@ def assemble(
     c = x[18:21]
     y0 = np.empty(18)
     T0 = np.zeros((18, k))
+    S = np.empty((5, 18))
     Rd = np.empty((3, 3))
     Rt = np.empty((3, 3))
     dR = np.empty((3, 3))
@@ -274,7 +343,11 @@ def assemble(
             for a in range(3):
                 for b in range(3):
                     T0[3 + 3 * a + b, 6] = dbase_R[i, a, b]
-        integrate(y0, T0, lengths[i], kse_inv, kbt_inv, f, Y[i], TT[i])
+        if with_jacobian:
+            integrate(y0, T0, lengths[i], kse_inv, kbt_inv, f, Y[i], TT[i])
+        else:
+            Y[i, 0, :] = y0
+            integrate_state(lengths[i], kse_inv, kbt_inv, f, Y[i], S)
 
         yL = Y[i, N]
         TL = TT[i, N]
@@ -528,3 +601,58 @@ def outputs(Y, A, e_t, kbt_inv0, youngs, radius, stress, torques):
         c1 = l2 * y[12] - l0 * y[14]
         c2 = l0 * y[13] - l1 * y[12]
         torques[i] = e_t[i, 0] * (y[15] + c0) + e_t[i, 1] * (y[16] + c1) + e_t[i, 2] * (y[17] + c2)
+
+
+@nb.njit(**_NB)
+def warm_solve(
+    theta, dq, dF, dM, x, Rc, Jinv, Jq, w_res, tol, max_iter,
+    e_r, e_t, A, beta, arm_length, offsets, direction,
+    base_pos, base_R, dbase_pos, dbase_R, att_pos, att_R, lengths, kse_inv, kbt_inv, f,
+    platform_force, ext_moment, Y, TT_none, r, J_dummy, Jq_dummy,
+):
+    """A whole warm start in one compiled call, in place on (x, Rc, Jinv).
+
+    Fills the base clamps at arm angles ``theta``, takes the first-order predictor from the
+    previous equilibrium (dr = Jq dq - (dF, dM), dx = -Jinv dr) and runs
+    :func:`chord_iterations` (Broyden-updated quasi-Newton) from it. Returns what
+    :func:`chord_iterations` returns. No Python runs between the iterations.
+    """
+    base_clamps(theta, e_r, e_t, A, beta, arm_length, offsets, direction, base_pos, base_R, dbase_pos, dbase_R)
+    n = x.shape[0]
+    dr = np.empty(n)
+    for a in range(n):
+        dr[a] = Jq[a, 0] * dq[0] + Jq[a, 1] * dq[1] + Jq[a, 2] * dq[2]
+    for a in range(3):
+        dr[18 + a] -= dF[a]
+        dr[21 + a] -= dM[a]
+    w = np.empty(3)
+    for a in range(n):
+        s = 0.0
+        for b in range(n):
+            s += Jinv[a, b] * dr[b]
+        if a >= 21:
+            w[a - 21] = -s
+        else:
+            x[a] -= s
+    x[21] = 0.0
+    x[22] = 0.0
+    x[23] = 0.0
+    Rn = Rc @ so3_exp(w)
+    Rc[:, :] = Rn
+    return chord_iterations(
+        x, Rc, Jinv, w_res, tol, max_iter,
+        base_pos, base_R, dbase_pos, dbase_R, att_pos, att_R, lengths, kse_inv, kbt_inv, f,
+        platform_force, ext_moment, Y, TT_none, r, J_dummy, Jq_dummy,
+    )
+
+
+@nb.njit(**_NB)
+def outputs_max(Y, A, e_t, kbt_inv0, youngs, radius, stress, torques):
+    """:func:`outputs`, then the flat index of the largest stress (one call instead of two)."""
+    outputs(Y, A, e_t, kbt_inv0, youngs, radius, stress, torques)
+    best = 0
+    flat = stress.ravel()
+    for k in range(flat.shape[0]):
+        if flat[k] > flat[best]:
+            best = k
+    return best

@@ -57,6 +57,45 @@ def _material(config: RobotConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return kse_inv, kbt_inv, f
 
 
+@dataclass(frozen=True, eq=False)
+class _Constants:
+    """The q- and load-independent data of one configuration, prepared once (cached)."""
+
+    e_r: np.ndarray
+    e_t: np.ndarray
+    A: np.ndarray
+    base_offsets: np.ndarray
+    joint_offsets: np.ndarray
+    att_pos: np.ndarray
+    att_R: np.ndarray
+    lengths: np.ndarray
+    kse_inv: np.ndarray
+    kbt_inv: np.ndarray
+    f: np.ndarray
+    weight: np.ndarray
+    w_res: np.ndarray
+    s_unk: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def _constants(config: RobotConfig) -> _Constants:
+    """The constants of ``config`` (one cache lookup per solve instead of several)."""
+    geo = clamp_geometry(config)
+    kse_inv, kbt_inv, f = _material(config)
+    c = _Constants(
+        e_r=np.ascontiguousarray(geo.e_r), e_t=np.ascontiguousarray(geo.e_t), A=np.ascontiguousarray(geo.A),
+        base_offsets=np.ascontiguousarray(geo.base_offsets),
+        joint_offsets=np.asarray(config.joint_offsets, dtype=float),
+        att_pos=np.ascontiguousarray(geo.att_pos), att_R=np.ascontiguousarray(geo.att_R),
+        lengths=np.ascontiguousarray(geo.lengths), kse_inv=kse_inv, kbt_inv=kbt_inv, f=f,
+        weight=config.platform_mass * np.asarray(config.gravity, dtype=float),
+        w_res=_residual_scale(config), s_unk=_unknown_scale(config),
+    )
+    for a in vars(c).values():
+        a.flags.writeable = False
+    return c
+
+
 def _problem(
     config: RobotConfig,
     q: np.ndarray,
@@ -65,22 +104,20 @@ def _problem(
     att_pos: np.ndarray | None = None,
     att_R: np.ndarray | None = None,
 ) -> _Problem:
-    geo = clamp_geometry(config)
+    c = _constants(config)
     B, R, dB, dR = base_clamps(config, q)
-    kse_inv, kbt_inv, f = _material(config)
-    weight = config.platform_mass * np.asarray(config.gravity, dtype=float)
     return _Problem(
         base_pos=B,
         base_R=R,
         dbase_pos=dB,
         dbase_R=dR,
-        att_pos=np.ascontiguousarray(geo.att_pos if att_pos is None else att_pos),
-        att_R=np.ascontiguousarray(geo.att_R if att_R is None else att_R),
-        lengths=np.ascontiguousarray(geo.lengths),
-        kse_inv=kse_inv,
-        kbt_inv=kbt_inv,
-        f=f,
-        platform_force=force + weight,
+        att_pos=c.att_pos if att_pos is None else np.ascontiguousarray(att_pos),
+        att_R=c.att_R if att_R is None else np.ascontiguousarray(att_R),
+        lengths=c.lengths,
+        kse_inv=c.kse_inv,
+        kbt_inv=c.kbt_inv,
+        f=c.f,
+        platform_force=force + c.weight,
         moment=moment,
     )
 

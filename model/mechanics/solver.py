@@ -36,6 +36,7 @@ from ._shooting import (
     _residual_scale,
     _unknown_scale,
     _Work,
+    _constants,
 )
 from .config import RobotConfig
 from ..errors import InvalidRequest, NotConverged
@@ -80,6 +81,18 @@ def read_only(a) -> np.ndarray:
 
 
 _ro = read_only
+
+
+def _freeze(a: np.ndarray) -> np.ndarray:
+    """Make an array this solve owns read-only, without a copy."""
+    a.flags.writeable = False
+    return a
+
+
+@lru_cache(maxsize=64)
+def _arc_lengths(config: RobotConfig, n_steps: int) -> np.ndarray:
+    """Arc length of every node (3, n_steps + 1) [m], read-only (shared by the solves)."""
+    return read_only(clamp_geometry(config).lengths[:, None] * (np.arange(n_steps + 1) / n_steps)[None, :])
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,12 +185,13 @@ def _vec3(name: str, value: object, *, default_zero: bool = True) -> np.ndarray:
     if value is None and default_zero:
         return np.zeros(3)
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = np.array(value, dtype=float)
     except (TypeError, ValueError):
         raise InvalidRequest(f"{name}: expected 3 numbers, got {value!r}") from None
     if arr.shape != (3,):
         raise InvalidRequest(f"{name}: expected 3 numbers, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    a, b, c = arr.tolist()
+    if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
         raise InvalidRequest(f"{name}: must be finite, got {arr.tolist()}")
     return arr
 
@@ -186,14 +200,15 @@ def validate_joints(config: RobotConfig, q: object, *, tolerance: float = 1e-9) 
     """Joint vector (3,) checked to be finite and inside the joint box, else InvalidRequest."""
     arr = _vec3("q", q, default_zero=False)
     lo, hi = config.joint_min, config.joint_max
-    bad = np.flatnonzero((arr < lo - tolerance) | (arr > hi + tolerance))
-    if bad.size:
-        i = int(bad[0])
-        raise InvalidRequest(
-            f"q[{i}] = {math.degrees(arr[i]):.3f} deg is outside the joint box "
-            f"[{math.degrees(lo):.1f}, {math.degrees(hi):.1f}] deg"
-        )
-    return np.clip(arr, lo, hi)
+    for i, v in enumerate(arr.tolist()):
+        if v < lo - tolerance or v > hi + tolerance:
+            raise InvalidRequest(
+                f"q[{i}] = {math.degrees(v):.3f} deg is outside the joint box "
+                f"[{math.degrees(lo):.1f}, {math.degrees(hi):.1f}] deg"
+            )
+        if v < lo or v > hi:
+            arr[i] = min(max(v, lo), hi)
+    return arr
 
 
 # --------------------------------------------------------------------------------------
@@ -295,7 +310,7 @@ def solve(
     work = _Work.new(options.n_steps)
     usable = initial is not None and initial.converged and initial.options.n_steps == options.n_steps
     iterations = 0
-    if usable and initial is not None and initial.config != config:
+    if usable and initial is not None and initial.config is not config and initial.config != config:
         # another configuration (e.g. a calibration changing the stiffness): its state is
         # still a good guess for damped Newton; else fall through to a cold start
         prob = _problem(config, q_arr, F, M)
@@ -308,19 +323,12 @@ def solve(
     if usable:
         assert initial is not None
         J0, Jq0 = initial.chord_jacobian_inverse, initial.chord_jacobian_q
-        # first-order predictor: dr = Jq dq - dF - dM  =>  dx = -J^-1 dr
-        dr = Jq0 @ (q_arr - initial.q)
-        dr[18:21] -= F - initial.force
-        dr[21:24] -= M - initial.moment
-        R_prev = np.array(initial.R_world_platform)
-        x_pred, R_pred = _apply_step(np.array(initial.x), R_prev, -(J0 @ dr))
-        prob = _problem(config, q_arr, F, M)
-        nr = _newton(prob, x_pred, R_pred, w_res, s_unk, options.tol, options.max_iter, work, (J0, Jq0))
+        nr = _warm(config, options, q_arr, F, M, initial, work)
         iterations += nr.iterations
         if nr.ok:
             return _package(config, options, q_arr, F, M, nr, iterations, "converged", "", work, t0)
         start = (initial.q, initial.force, initial.moment)
-        start_x, start_R, chord = np.array(initial.x), R_prev, (J0, Jq0)
+        start_x, start_R, chord = np.array(initial.x), np.array(initial.R_world_platform), (J0, Jq0)
     else:
         seed = _reference_seed(config, options)
         start = (seed.q, np.zeros(3), np.zeros(3))
@@ -334,6 +342,35 @@ def solve(
         f"{M.tolist()} N m ({nr.why})"
     )
     return _package(config, options, q_arr, F, M, nr, iterations, status, msg, work, t0)
+
+
+def _warm(
+    config: RobotConfig, options: SolverOptions, q: np.ndarray, F: np.ndarray, M: np.ndarray,
+    initial: Equilibrium, work: _Work,
+) -> _NewtonResult:
+    """Warm start from ``initial``: predictor and quasi-Newton in one compiled call
+    (:func:`kernel.warm_solve`); if that stalls, damped Newton from where it stopped."""
+    c = _constants(config)
+    theta = config.joint_direction * q + c.joint_offsets
+    x = np.array(initial.x)
+    Rc = np.array(initial.R_world_platform)
+    Jinv = np.array(initial.chord_jacobian_inverse)  # updated in place by Broyden steps
+    Jq = initial.chord_jacobian_q
+    B, R, dB, dR = np.empty((3, 3)), np.empty((3, 3, 3)), np.empty((3, 3)), np.empty((3, 3, 3))
+    platform_force = F + c.weight
+    status, its, res = kernel.warm_solve(
+        theta, q - initial.q, F - initial.force, M - initial.moment, x, Rc, Jinv, Jq, c.w_res, options.tol,
+        min(options.max_iter, 12),
+        c.e_r, c.e_t, c.A, config.base_clamp_angle, config.arm_length, c.base_offsets, config.joint_direction,
+        B, R, dB, dR, c.att_pos, c.att_R, c.lengths, c.kse_inv, c.kbt_inv, c.f, platform_force, M,
+        work.Y, work.TT_none, work.r, work.J, work.Jq,
+    )
+    if status == 0:
+        return _NewtonResult(True, x, Rc, float(res), int(its), "converged", Jinv, Jq)
+    prob = _Problem(B, R, dB, dR, c.att_pos, c.att_R, c.lengths, c.kse_inv, c.kbt_inv, c.f, platform_force, M)
+    nr = _newton(prob, x, Rc, c.w_res, c.s_unk, options.tol, max(1, options.max_iter - int(its)), work)
+    nr.iterations += int(its)
+    return nr
 
 
 def _continue(
@@ -421,13 +458,12 @@ def _package(
         res = float(np.linalg.norm(_residual_scale(config) * work.r))
     Y = work.Y
     N = Y.shape[1] - 1
-    geo = clamp_geometry(config)
-    arc = geo.lengths[:, None] * (np.arange(N + 1) / N)[None, :]
+    c = _constants(config)
+    arc = _arc_lengths(config, N)
     stress = np.empty((3, N + 1))
     torques = np.empty(3)
-    kernel.outputs(Y, geo.A, geo.e_t, 1.0 / config.bending_stiffness, config.youngs_modulus,
-                   config.rod_diameter / 2.0, stress, torques)
-    imax = int(np.argmax(stress))
+    imax = int(kernel.outputs_max(Y, c.A, c.e_t, c.kbt_inv[0], config.youngs_modulus, config.rod_diameter / 2.0,
+                                  stress, torques))
     rod, node = divmod(imax, N + 1)
     n0 = Y[:, 0, 12:15]
     m0 = Y[:, 0, 15:18]
@@ -441,22 +477,22 @@ def _package(
         solve_time_s=time.perf_counter() - t0,
         config=config,
         options=options,
-        q=_ro(q),
-        force=_ro(F),
-        moment=_ro(M),
+        q=_freeze(q),
+        force=_freeze(F),
+        moment=_freeze(M),
         platform_position=_ro(x[18:21]),
         R_world_platform=_ro(Rc),
-        arc_length=_ro(arc),
+        arc_length=arc,
         rod_points=Y[:, :, 0:3],
         rod_frames=Y[:, :, 3:12].reshape(3, N + 1, 3, 3),
         rod_forces=Y[:, :, 12:15],
         rod_moments=Y[:, :, 15:18],
-        rod_stress=_ro(stress),
+        rod_stress=_freeze(stress),
         max_bending_stress=float(stress.flat[imax]),
         max_stress_location=(rod, float(arc[rod, node])),
-        servo_torques=_ro(torques),
+        servo_torques=_freeze(torques),
         base_wrenches=_ro(np.concatenate([n0, m0], axis=1)),
         x=_ro(x),
-        chord_jacobian_inverse=_ro(nr.Jinv),
-        chord_jacobian_q=_ro(nr.Jq),
+        chord_jacobian_inverse=_freeze(nr.Jinv),
+        chord_jacobian_q=nr.Jq if not nr.Jq.flags.writeable else _ro(nr.Jq),
     )
