@@ -220,6 +220,7 @@ class _Seed:
     q: np.ndarray  # joints the seed is solved at (q = 0: arm angles = the offsets)
     x: np.ndarray
     Rc: np.ndarray
+    chord: tuple[np.ndarray, np.ndarray] | None = None  # (J^-1, dr/dq) there, for the tangent predictor
 
 
 def _straight_guess(config: RobotConfig, prob: _Problem) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -273,6 +274,49 @@ def _reference_seed(config: RobotConfig, options: SolverOptions) -> _Seed:
     x.flags.writeable = False
     Rc.flags.writeable = False
     return _Seed(q=q0, x=x, Rc=Rc)
+
+
+SEED_LEVELS = 3
+"""Unloaded seeds per joint across the joint box (3: its ends and middle, 27 in all)."""
+
+
+def _seed_node(config: RobotConfig, q: np.ndarray) -> tuple[int, int, int]:
+    """The lattice node nearest to ``q``."""
+    span = config.joint_max - config.joint_min
+    k = np.rint((np.asarray(q) - config.joint_min) / span * (SEED_LEVELS - 1))
+    return tuple(int(v) for v in np.clip(k, 0, SEED_LEVELS - 1))  # type: ignore[return-value]
+
+
+@lru_cache(maxsize=16 * SEED_LEVELS**3)
+def _lattice_seed(config: RobotConfig, options: SolverOptions, node: tuple[int, int, int]) -> _Seed:
+    """The unloaded equilibrium at a node of the seed lattice (cached per configuration).
+
+    Built lazily by continuation from a fixed parent (the node with its largest index
+    lowered by one; the parent of the origin node is the reference at q = 0), so a seed,
+    and every cold solve that starts from it, is the same whichever solves ran before and
+    in whichever process: cold results depend on (config, q, load) alone.
+    """
+    span = config.joint_max - config.joint_min
+    q = config.joint_min + span * np.asarray(node, dtype=float) / (SEED_LEVELS - 1)
+    if max(node) == 0:
+        parent = _reference_seed(config, options)
+    else:
+        j = int(np.argmax(node))
+        up = list(node)
+        up[j] -= 1
+        parent = _lattice_seed(config, options, tuple(up))  # type: ignore[arg-type]
+    if np.allclose(parent.q, q, atol=0.0, rtol=0.0) and parent.chord is not None:
+        return parent
+    work = _Work.new(options.n_steps)
+    zero = np.zeros(3)
+    nr = _continue(config, options, (parent.q, zero, zero), (q, zero, zero), np.array(parent.x), np.array(parent.Rc),
+                   work, parent.chord)
+    if not nr.ok:
+        raise NotConverged(f"could not build the seed equilibrium at q = {np.degrees(q).round(2).tolist()} deg")
+    arrays = (q, nr.x, nr.Rc, nr.Jinv, nr.Jq)
+    for a in arrays:
+        a.flags.writeable = False
+    return _Seed(q=q, x=nr.x, Rc=nr.Rc, chord=(nr.Jinv, nr.Jq))
 
 
 # --------------------------------------------------------------------------------------
@@ -330,9 +374,12 @@ def solve(
         start = (initial.q, initial.force, initial.moment)
         start_x, start_R, chord = np.array(initial.x), np.array(initial.R_world_platform), (J0, Jq0)
     else:
-        seed = _reference_seed(config, options)
+        try:
+            seed = _lattice_seed(config, options, _seed_node(config, q_arr))
+        except NotConverged:
+            seed = _reference_seed(config, options)
         start = (seed.q, np.zeros(3), np.zeros(3))
-        start_x, start_R, chord = np.array(seed.x), np.array(seed.Rc), None
+        start_x, start_R, chord = np.array(seed.x), np.array(seed.Rc), seed.chord
     nr = _continue(config, options, start, (q_arr, F, M), start_x, start_R, work, chord)
     iterations += nr.iterations
     status = "converged" if nr.ok else "continuation_failed"
