@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..mechanics.sensitivity import linearize
+from ..mechanics.sensitivity import linearize, with_exact_chord
 from ..mechanics.solver import Equilibrium, SolverOptions, solve
 from ..mechanics.stability import assess_stability
 from .stiffness import compliance_from
@@ -42,14 +42,15 @@ class CriticalLoad:
     """Unit eigenvector (6,) of the unstable scaled platform mode (position, rotation), zeros if none."""
 
 
-def _test(eq: Equilibrium) -> tuple[bool, int, np.ndarray]:
+def _test(eq: Equilibrium) -> tuple[bool, int, np.ndarray, Equilibrium]:
+    """(stable, kind, mode, ``eq`` with its exact chord for the ramp's next warm start)."""
     lin = linearize(eq)
     C = compliance_from(eq, lin)
     st = assess_stability(eq, lin, compliance=C)
     if st.stable:
-        return True, NONE, np.zeros(6)
+        return True, NONE, np.zeros(6), with_exact_chord(eq, lin)
     if any(s is not None for s in st.conjugate_points):
-        return False, ROD, np.zeros(6)
+        return False, ROD, np.zeros(6), eq
     cfg = eq.config
     L, EI = cfg.rod_length, cfg.bending_stiffness
     D = np.diag([L, L, L, 1.0, 1.0, 1.0]) / np.sqrt(EI / L)
@@ -62,7 +63,7 @@ def _test(eq: Equilibrium) -> tuple[bool, int, np.ndarray]:
         kind = TILT
     else:
         kind = TRANSLATION
-    return False, kind, m
+    return False, kind, m, eq
 
 
 def critical_load(
@@ -94,7 +95,7 @@ def critical_load(
         if not e.converged:
             hi, kind = s, FOLD
             break
-        ok, kind, mode = _test(e)
+        ok, kind, mode, e = _test(e)
         if not ok:
             hi = s
             break
@@ -108,7 +109,7 @@ def critical_load(
         if not e.converged:
             hi, kind = mid, FOLD
             continue
-        ok, k, m = _test(e)
+        ok, k, m, e = _test(e)
         if ok:
             lo, prev = mid, e
         else:

@@ -16,7 +16,7 @@ import numpy as np
 from ..mechanics.config import RobotConfig
 from ..errors import InvalidRequest
 from ..mechanics.safety import is_safe
-from ..mechanics.sensitivity import linearize
+from ..mechanics.sensitivity import linearize, with_exact_chord
 from ..mechanics.solver import Equilibrium, SolverOptions, solve
 from ..mechanics.stability import assess_stability
 from .critical import critical_load
@@ -28,7 +28,7 @@ from .stiffness import (
     translational_stiffness,
 )
 
-RESULT_VERSION = 2
+RESULT_VERSION = 3
 """Bumped whenever a change of this package changes the numbers a sweep produces (it is part
 of the checkpoint key, so a resumed sweep never mixes results of two versions)."""
 
@@ -99,7 +99,8 @@ def _empty(m: int) -> dict[str, np.ndarray]:
     return {k: np.full((m, *shape), fill, dtype=dt) for k, (shape, dt, fill) in COLUMNS.items()}
 
 
-def _record(out: dict[str, np.ndarray], j: int, eq: Equilibrium, spec: SweepSpec) -> None:
+def _record(out: dict[str, np.ndarray], j: int, eq: Equilibrium, spec: SweepSpec) -> Equilibrium:
+    """Fill row j from ``eq``; returns ``eq`` with the exact chord for the next warm start."""
     out["converged"][j] = True
     out["position"][j] = eq.platform_position
     out["rotation_vector"][j] = eq.platform_rotation_vector
@@ -107,6 +108,7 @@ def _record(out: dict[str, np.ndarray], j: int, eq: Equilibrium, spec: SweepSpec
     out["stress_rod"][j], out["stress_arc"][j] = eq.max_stress_location
     out["servo_torques"][j] = eq.servo_torques
     lin = linearize(eq)
+    nxt = with_exact_chord(eq, lin)
     C = compliance_from(eq, lin)
     out["compliance"][j] = C
     out["stiffness"][j] = translational_stiffness(C)
@@ -116,13 +118,14 @@ def _record(out: dict[str, np.ndarray], j: int, eq: Equilibrium, spec: SweepSpec
         out["stability_margin"][j] = st.margin
         out["conjugate_points"][j] = [np.nan if s is None else s for s in st.conjugate_points]
     if spec.probe_force is not None:
-        K, disp, _ = probe_stiffness(eq, spec.probe_force, options=spec.options)
+        K, disp, _ = probe_stiffness(nxt, spec.probe_force, options=spec.options)
         out["probe_stiffness"][j] = K
         out["probe_displacement"][j] = disp
     if spec.critical_direction is not None:
-        cl = critical_load(eq, spec.critical_direction, step=spec.critical_step, max_load=spec.critical_max,
+        cl = critical_load(nxt, spec.critical_direction, step=spec.critical_step, max_load=spec.critical_max,
                            bisections=4, options=spec.options)
         out["critical_load"][j], out["critical_kind"][j], out["critical_mode"][j] = cl.load, cl.kind, cl.mode
+    return nxt
 
 
 def evaluate_path(spec: SweepSpec, q_path: np.ndarray) -> dict[str, np.ndarray]:
@@ -143,8 +146,7 @@ def evaluate_path(spec: SweepSpec, q_path: np.ndarray) -> dict[str, np.ndarray]:
             its += eq.iterations
         out["iterations"][j] = its
         if eq.converged:
-            _record(out, j, eq, spec)
-            prev = eq
+            prev = _record(out, j, eq, spec)
     return out
 
 

@@ -656,3 +656,81 @@ def outputs_max(Y, A, e_t, kbt_inv0, youngs, radius, stress, torques):
         if flat[k] > flat[best]:
             best = k
     return best
+
+
+@nb.njit(**_NB)
+def _det_lu(M):
+    """Determinant of a small square matrix by LU with partial pivoting (M is overwritten)."""
+    n = M.shape[0]
+    det = 1.0
+    for c in range(n):
+        p = c
+        big = abs(M[c, c])
+        for r in range(c + 1, n):
+            if abs(M[r, c]) > big:
+                big = abs(M[r, c])
+                p = r
+        if big == 0.0:
+            return 0.0
+        if p != c:
+            det = -det
+            for j in range(n):
+                t = M[c, j]
+                M[c, j] = M[p, j]
+                M[p, j] = t
+        piv = M[c, c]
+        det *= piv
+        for r in range(c + 1, n):
+            fac = M[r, c] / piv
+            if fac != 0.0:
+                for j in range(c + 1, n):
+                    M[r, j] -= fac * M[c, j]
+    return det
+
+
+@nb.njit(**_NB)
+def conjugate_point(s, frames, tangent, idx):
+    """Arc length of the first conjugate point (see model.mechanics.rod.first_conjugate_point),
+    or -1.0 if there is none. frames (N+1, 3, 3); tangent (N+1, 18, >= 6): derivatives with
+    respect to (n0, m0); idx: the (p, theta) rows and (n0, m0) columns kept (all six: 0..5)."""
+    N1 = s.shape[0]
+    m = idx.shape[0]
+    full = np.empty((6, 6))
+    Ms = np.empty((m, m))
+    det_prev = 0.0
+    sign0 = 0.0
+    for j in range(1, N1):
+        sc = 1.0 / s[j] if s[j] > 0 else 0.0
+        for k in range(6):
+            for a in range(3):
+                full[a, k] = tangent[j, a, k] * sc
+            # W = R^T dR, w = vee of its skew part
+            W21 = 0.0
+            W12 = 0.0
+            W02 = 0.0
+            W20 = 0.0
+            W10 = 0.0
+            W01 = 0.0
+            for b in range(3):
+                W21 += frames[j, b, 2] * tangent[j, 3 + 3 * b + 1, k]
+                W12 += frames[j, b, 1] * tangent[j, 3 + 3 * b + 2, k]
+                W02 += frames[j, b, 0] * tangent[j, 3 + 3 * b + 2, k]
+                W20 += frames[j, b, 2] * tangent[j, 3 + 3 * b + 0, k]
+                W10 += frames[j, b, 1] * tangent[j, 3 + 3 * b + 0, k]
+                W01 += frames[j, b, 0] * tangent[j, 3 + 3 * b + 1, k]
+            full[3, k] = 0.5 * (W21 - W12)
+            full[4, k] = 0.5 * (W02 - W20)
+            full[5, k] = 0.5 * (W10 - W01)
+        for a in range(m):
+            for b in range(m):
+                Ms[a, b] = full[idx[a], idx[b]]
+        det = _det_lu(Ms)
+        if j == 1:
+            sign0 = np.sign(det)
+        elif np.sign(det) != sign0:
+            a = det_prev
+            b = det
+            t = a / (a - b) if a != b else 0.0
+            return s[j - 1] + t * (s[j] - s[j - 1])
+        det_prev = det
+    return -1.0

@@ -139,25 +139,9 @@ def first_conjugate_point(
     e.g. (0, 4) for bending in the xz plane: an isotropic straight rod has double roots
     (two bending planes) that do not change the full determinant's sign.
     """
-    dp = tangent[:, 0:3, :]
-    dth = rotation_tangent(frames, tangent[:, 3:12, :])
-    M = np.concatenate([dp, dth], axis=1)  # (N+1, 6, 6)
-    # scale rows/cols so the determinant is O(1) near the base: positions by 1/s
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sc = np.where(s > 0, 1.0 / s, 0.0)
-    Ms = M.copy()
-    Ms[:, 0:3, :] *= sc[:, None, None]
-    if components is not None:
-        idx = np.asarray(components)
-        Ms = Ms[:, idx][:, :, idx]
-    det = np.linalg.det(Ms[1:])
-    sign0 = np.sign(det[0])
-    for j in range(1, det.size):
-        if np.sign(det[j]) != sign0:
-            a, b = det[j - 1], det[j]
-            t = a / (a - b) if a != b else 0.0
-            return float(s[j] + t * (s[j + 1] - s[j]))
-    return None
+    idx = np.arange(6) if components is None else np.asarray(components, dtype=np.int64)
+    out = kernel.conjugate_point(np.asarray(s, dtype=float), frames, tangent, idx)
+    return None if out < 0 else float(out)
 
 
 def tip_stiffness(sol: RodSolution) -> np.ndarray:

@@ -8,6 +8,7 @@ Rotations are reported as world-frame small-angle vectors.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,6 +64,26 @@ def linearize(eq: Equilibrium) -> Linearization:
     prob = _problem(eq.config, np.asarray(eq.q), np.asarray(eq.force), np.asarray(eq.moment))
     _assemble(prob, np.array(eq.x), np.array(eq.R_world_platform), work, jacobian=True)
     return Linearization(J=work.J, Jq=work.Jq, tangents=work.TT)
+
+
+def with_exact_chord(eq: Equilibrium, lin: Linearization) -> Equilibrium:
+    """``eq`` carrying the exact inverse Jacobian and dr/dq of ``lin`` for its next warm start.
+
+    A sweep that linearizes every point anyway (stiffness, stability) hands this to the next
+    solve: its predictor is then the exact tangent and its quasi-Newton starts from the exact
+    Jacobian, so large steps (a grid step, a load ramp) still converge without a fresh
+    Jacobian. The state is unchanged; only the solver's starting data differ.
+    """
+    try:
+        Jinv = np.linalg.inv(lin.J)
+    except np.linalg.LinAlgError:
+        return eq
+    if not np.all(np.isfinite(Jinv)):
+        return eq
+    Jinv.flags.writeable = False
+    Jq = np.array(lin.Jq)
+    Jq.flags.writeable = False
+    return dataclasses.replace(eq, chord_jacobian_inverse=Jinv, chord_jacobian_q=Jq)
 
 
 def _platform_rows(dx: np.ndarray, R: np.ndarray) -> np.ndarray:
