@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "app.cli.estimate",
     "app.cli.bench",
     "app.cli.analysis",
+    "app.cli.design",
     "app.cli.serve",
     "app.cli.hardware",
     "app.cli.vision",

@@ -10,8 +10,9 @@ from typing import TextIO
 class ProgressBar:
     """``update(n)`` after each finished piece of work; ``close()`` at the end."""
 
-    def __init__(self, total: int, label: str = "", *, stream: TextIO | None = None, width: int = 30) -> None:
-        self.total, self.label, self.width = max(int(total), 1), label, width
+    def __init__(self, total: int, label: str = "", *, stream: TextIO | None = None, width: int = 30,
+                 unit: str = "points") -> None:
+        self.total, self.label, self.width, self.unit = max(int(total), 1), label, width, unit
         self.stream = stream or sys.stderr
         self.done = 0
         self.t0 = time.perf_counter()
@@ -33,7 +34,8 @@ class ProgressBar:
         fresh = self.done - getattr(self, "_base", 0)
         rate = fresh / elapsed if elapsed > 0 and fresh > 0 else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else float("nan")
-        text = f"{self.label} {self.done}/{self.total} points, {rate:.0f} points/s, ETA {eta:.0f} s"
+        text = (f"{self.label} {self.done}/{self.total} {self.unit}, {rate:.{0 if rate >= 10 else 2}f} {self.unit}/s, "
+                f"ETA {eta:.0f} s")
         if self._tty:
             now = time.perf_counter()
             if not final and now - self._last_draw < 0.1:
