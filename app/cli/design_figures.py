@@ -18,6 +18,15 @@ def _plt():
     return plt
 
 
+def _plain_log_ticks(axis) -> None:
+    """Log axis labelled with plain numbers, no minor labels (they overlap)."""
+    from matplotlib import ticker
+
+    axis.set_major_locator(ticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(ticker.FormatStrFormatter("%g"))
+    axis.set_minor_formatter(ticker.NullFormatter())
+
+
 def figure_front(spec: DesignSpec, rows: list[DesignScores], front: list[int], best: int | None, path: Path) -> None:
     """Lateral reach against force resolution, coloured by critical load; the front and the best design marked."""
     plt = _plt()
@@ -40,6 +49,7 @@ def figure_front(spec: DesignSpec, rows: list[DesignScores], front: list[int], b
     if t.min_lateral_reach > 0:
         ax.axhline(t.min_lateral_reach * 1e3, color="r", lw=0.8, ls="--")
     ax.set_xscale("log")
+    _plain_log_ticks(ax.xaxis)
     ax.set_xlabel("force resolution [mN] (Cramer-Rao bound of a tared force, worst direction and pose)")
     ax.set_ylabel("lateral reach [mm] (free workspace)")
     ax.set_title(f"{len(ok)} designs")
@@ -64,6 +74,7 @@ def figure_materials(spec: DesignSpec, rows: list[DesignScores], path: Path) -> 
     axes[0].set_ylabel("critical compressive load [N]")
     axes[1].set_ylabel("force resolution [mN]")
     axes[1].set_yscale("log")
+    _plain_log_ticks(axes[1].yaxis)
     for ax in axes:
         ax.set_xlabel("rod diameter [mm]")
         ax.legend(fontsize=8)
