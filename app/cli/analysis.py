@@ -23,7 +23,7 @@ from model.errors import InvalidRequest
 
 from .analysis_files import save_csv, save_json, save_npz, save_safe_region
 from .progress import ProgressBar
-from .sweeps import EXECUTORS, Checkpoints, run_sweep
+from .sweeps import EXECUTORS, Checkpoints, run_sweeps
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -77,20 +77,29 @@ def _setup(args: argparse.Namespace) -> tuple[RobotConfig, JointGrid, Path]:
 
 
 def _run(args: argparse.Namespace, spec: SweepSpec, grid: JointGrid, out: Path, label: str) -> SweepResult:
-    bar = None if args.quiet else ProgressBar(grid.size, label)
+    return _run_many(args, [(spec, label)], grid, out)[0]
+
+
+def _run_many(args: argparse.Namespace, sweeps: list[tuple[SweepSpec, str]], grid: JointGrid,
+              out: Path) -> list[SweepResult]:
+    """Run the sweeps on one pool of workers (costliest first), write each one's NPZ and CSV."""
+    label = sweeps[0][1] if len(sweeps) == 1 else f"{len(sweeps)} sweeps"
+    bar = None if args.quiet else ProgressBar(grid.size * len(sweeps), label)
     ckpt = out / "checkpoints"
     if args.fresh:
-        shutil.rmtree(Checkpoints(ckpt, spec, grid, args.chunk_size, label).dir, ignore_errors=True)
-    result = run_sweep(
-        spec, grid, chunk_size=args.chunk_size, executor=args.executor, workers=args.workers,
-        scheduler=args.scheduler, checkpoint_dir=ckpt, label=label,
+        for spec, lab in sweeps:
+            shutil.rmtree(Checkpoints(ckpt, spec, grid, args.chunk_size, lab).dir, ignore_errors=True)
+    results = run_sweeps(
+        sweeps, grid, chunk_size=args.chunk_size, executor=args.executor, workers=args.workers,
+        scheduler=args.scheduler, checkpoint_dir=ckpt,
         progress=None if bar is None else (lambda n, restored: bar.update(n, skipped=restored)),
     )
     if bar is not None:
         bar.close()
-    save_npz(result, out / f"{label}.npz")
-    save_csv(result, out / f"{label}.csv")
-    return result
+    for result, (_, lab) in zip(results, sweeps):
+        save_npz(result, out / f"{lab}.npz")
+        save_csv(result, out / f"{lab}.csv")
+    return results
 
 
 def _load_label(force: np.ndarray) -> str:
@@ -109,14 +118,12 @@ def _workspace(args: argparse.Namespace) -> int:
         forces += [s * args.load_n * np.eye(3)[i] for i in range(3) for s in (1.0, -1.0)]
     forces += [np.asarray(f, dtype=float) for f in (args.force or [])]
     critical = None if (args.no_critical_load or not stability) else (0.0, 0.0, -1.0)
-    free = _run(args, SweepSpec(config, stability=stability, critical_direction=critical,
-                                critical_max=args.critical_max_n), grid, out, "free")
+    sweeps = [(SweepSpec(config, stability=stability, critical_direction=critical, critical_max=args.critical_max_n),
+               "free")]
+    sweeps += [(SweepSpec(config, force=tuple(f), stability=stability), _load_label(f)) for f in forces]
+    free, *loaded = _run_many(args, sweeps, grid, out)
     summary: dict[str, Any] = {"free": summarize(free), "constrained": {}}
-    loaded = []
-    for f in forces:
-        label = _load_label(f)
-        r = _run(args, SweepSpec(config, force=tuple(f), stability=stability), grid, out, label)
-        loaded.append(r)
+    for r, (_, label) in zip(loaded, sweeps[1:]):
         summary["constrained"][label] = summarize(r)
     files = {"free": "free.npz"}
     if stability and grid.is_uniform:

@@ -120,53 +120,80 @@ def run_sweep(
     stored by an earlier (killed) run of the same sweep are reused.
     ``progress(n_points, restored)`` is called after each chunk.
     """
+    return run_sweeps([(spec, label)], grid, chunk_size=chunk_size, executor=executor, workers=workers,
+                      scheduler=scheduler, client=client, checkpoint_dir=checkpoint_dir, progress=progress)[0]
+
+
+def run_sweeps(
+    sweeps: list[tuple[SweepSpec, str]],
+    grid: JointGrid,
+    *,
+    chunk_size: int = 128,
+    executor: str = "process",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    client: Any = None,
+    checkpoint_dir: str | Path | None = None,
+    progress: Progress | None = None,
+) -> list[SweepResult]:
+    """Several sweeps ``(spec, label)`` of one grid at once: the chunks of all of them share one
+    pool of workers (submitted in the order given: put the costliest first), so a light sweep
+    fills the cores a heavy one leaves idle. Each result is the one :func:`run_sweep` gives."""
     if scheduler is not None or client is not None:
         executor = "dask"
     if executor not in EXECUTORS:
         raise ValueError(f"executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
     chunks = chunk_paths(grid, chunk_size)
     points = grid.points()
-    store = Checkpoints(Path(checkpoint_dir), spec, grid, chunk_size, label) if checkpoint_dir else None
-    parts: dict[int, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
-    if store is not None:
+    stores = [Checkpoints(Path(checkpoint_dir), spec, grid, chunk_size, label) if checkpoint_dir else None
+              for spec, label in sweeps]
+    parts: list[dict[int, tuple[np.ndarray, dict[str, np.ndarray]]]] = [{} for _ in sweeps]
+    for k, store in enumerate(stores):
+        if store is None:
+            continue
         for c, idx in enumerate(chunks):
             cols = store.load(c, idx)
             if cols is not None:
-                parts[c] = (idx, cols)
-        if parts and progress:
-            progress(sum(len(p[0]) for p in parts.values()), True)
-    todo = [c for c in range(len(chunks)) if c not in parts]
+                parts[k][c] = (idx, cols)
+        if parts[k] and progress:
+            progress(sum(len(p[0]) for p in parts[k].values()), True)
+    todo = [(k, c) for k in range(len(sweeps)) for c in range(len(chunks)) if c not in parts[k]]
 
-    def finish(c: int, cols: dict[str, np.ndarray]) -> None:
-        parts[c] = (chunks[c], cols)
+    def finish(task: tuple[int, int], cols: dict[str, np.ndarray]) -> None:
+        k, c = task
+        parts[k][c] = (chunks[c], cols)
+        store = stores[k]
         if store is not None:
             store.save(c, chunks[c], cols)
         if progress:
             progress(len(chunks[c]), False)
 
-    if todo:
+    jobs = [((k, c), sweeps[k][0], points[chunks[c]]) for k, c in todo]
+    if jobs:
         if executor == "dask":
-            _run_dask(spec, points, chunks, todo, finish, scheduler, client)
+            _run_dask(jobs, finish, scheduler, client)
         elif executor == "serial" or (workers == 1 and executor == "process"):
-            for c in todo:
-                finish(c, evaluate_path(spec, points[chunks[c]]))
+            for task, spec, path in jobs:
+                finish(task, evaluate_path(spec, path))
         else:
             n = workers or os.cpu_count() or 1
             if executor == "process":
-                _warm_up(spec)
+                for spec, _ in sweeps:
+                    _warm_up(spec)
             pool = _local_executor(executor, n)
             try:
-                futures = {pool.submit(evaluate_path, spec, points[chunks[c]]): c for c in todo}
+                futures = {pool.submit(evaluate_path, spec, path): task for task, spec, path in jobs}
                 for fut in as_completed(futures):
                     finish(futures[fut], fut.result())
             finally:
                 pool.shutdown(wait=True, cancel_futures=True)
-    return assemble(spec, grid, chunk_size, [parts[c] for c in sorted(parts)])
+    return [assemble(spec, grid, chunk_size, [parts[k][c] for c in sorted(parts[k])])
+            for k, (spec, _) in enumerate(sweeps)]
 
 
 def _run_dask(
-    spec: SweepSpec, points: np.ndarray, chunks: list[np.ndarray], todo: list[int],
-    finish: Callable[[int, dict[str, np.ndarray]], None], scheduler: str | None, client: Any,
+    jobs: list[tuple[tuple[int, int], SweepSpec, np.ndarray]],
+    finish: Callable[[tuple[int, int], dict[str, np.ndarray]], None], scheduler: str | None, client: Any,
 ) -> None:
     try:
         from distributed import Client
@@ -177,7 +204,7 @@ def _run_dask(
     if own:
         client = Client(scheduler)
     try:
-        futures = {client.submit(evaluate_path, spec, points[chunks[c]], pure=False): c for c in todo}
+        futures = {client.submit(evaluate_path, spec, path, pure=False): task for task, spec, path in jobs}
         for fut in dask_completed(list(futures)):
             finish(futures[fut], fut.result())
     finally:
