@@ -22,13 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from model.design import SCORING_VERSION, Design, DesignScores, DesignSpec, Task, evaluate_design
+from model.design import SCORING_VERSION, Design, DesignScores, DesignSpec, evaluate_design
 from model.mechanics.solver import solve
 
 
 def design_key(spec: DesignSpec, design: Design) -> str:
     """What a design's scores depend on (the task and the front's objectives do not count)."""
-    scored = dataclasses.replace(spec, task=Task(), objectives=(), samples=None, seed=0, levels=2, parameters=())
+    scored = dataclasses.replace(spec, task=None, objectives=(), samples=None, seed=0, levels=2, parameters=())
     text = repr((SCORING_VERSION, scored, design.values))
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 

@@ -45,6 +45,8 @@ def task_failures(row: DesignScores, task: Task, load: float) -> list[str]:
         out.append(f"force resolution {s['force_resolution'] * 1e3:.2f} mN > {task.max_force_resolution * 1e3:.2f} mN")
     if not s["safe_fraction"] >= task.min_safe_fraction:
         out.append(f"safe share of the joint box {s['safe_fraction']:.0%} < {task.min_safe_fraction:.0%}")
+    if not s["stiffness_min"] >= task.min_stiffness:
+        out.append(f"stiffness {s['stiffness_min']:.0f} N/m < {task.min_stiffness:.0f} N/m")
     if not s["servo_margin"] >= task.min_servo_margin:
         out.append(f"servo torque margin {s['servo_margin']:.2f} < {task.min_servo_margin:.2f}")
     if task.min_load > 0:

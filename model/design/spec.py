@@ -78,6 +78,8 @@ class Task:
     """Share of the joint box inside the safe region, free and under every load."""
     min_servo_margin: float = 1.0
     """Stall torque over the largest servo torque."""
+    min_stiffness: float = 0.0
+    """Smallest principal translational stiffness over the poses [N/m]."""
     prefer: str = "-force_resolution"
     """The score that ranks the designs that fulfil the task ('-' smaller is better, '+' larger)."""
 
