@@ -170,4 +170,6 @@ def evaluate_design(spec: DesignSpec, design: Design) -> DesignScores:
         scores = score_config(spec, config)
     except NotConverged as exc:
         return DesignScores(design.index, design.values, False, f"not solvable: {exc}", nan, time.perf_counter() - t0)
+    except np.linalg.LinAlgError as exc:  # a singular stiffness: the design has a mechanism
+        return DesignScores(design.index, design.values, False, f"singular: {exc}", nan, time.perf_counter() - t0)
     return DesignScores(design.index, design.values, True, "", tuple(scores.items()), time.perf_counter() - t0)
