@@ -440,6 +440,12 @@ def _continue(
     dq = float(np.max(np.abs(q1 - q0)))
     dload = max(float(np.max(np.abs(F1 - F0))) * L**2 / EI, float(np.max(np.abs(M1 - M0))) * L / EI)
     n_min = max(1, math.ceil(dq / options.max_joint_step), math.ceil(dload / options.max_load_step))
+    if n_min > options.max_continuation_steps:
+        # steps are at most 1 / n_min long: the path cannot be finished, so say so at once
+        # (a load ramp's large step past a fold would otherwise spend all its steps first)
+        return _NewtonResult(False, x, Rc, math.inf, 0,
+                             f"continuation reached 0% of the path: it needs at least {n_min} steps, more than "
+                             f"the {options.max_continuation_steps} allowed", np.eye(N_UNKNOWNS), np.zeros((N_UNKNOWNS, 3)))
     max_step = 1.0 / n_min
     step = max_step
     lam, lam_prev = 0.0, 0.0
