@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "app.cli.estimate",
     "app.cli.bench",
     "app.cli.analysis",
+    "app.cli.design",
     "app.cli.serve",
     "app.cli.record",
     "app.cli.replay",
