@@ -322,7 +322,8 @@ function renderEstimates(s) {
   $("s-force").classList.toggle("stale", !!(fe && e.force_stale));
   // what the images lacked that the estimates did without (the estimate used the rest)
   const notes = [...((qe && qe.notes) || []), ...((fe && fe.notes) || [])];
-  setText($("s-notes"), notes.length ? notes.join("; ") : "-");
+  setText($("s-notes"), notes.join("; "));
+  setProp($("row-notes"), "hidden", !notes.length);  // the row only when there is something to say
   const ref = s.reference;
   setText($("s-ref"), ref ? `${ref.run_id}, ${clock(ref.captured_at)} at (${fmt(ref.q_rad, DEG, 2)})°` + (ref.stale ? " (the robot moved away: set a new one here)" : "") : "none: tared forces need one");
   $("s-ref").classList.toggle("stale", !!(ref && ref.stale));

@@ -85,7 +85,6 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         force_stream = ForceStream(hub, built.config, _servo_calibration(settings),
                                    control_rate_hz=settings.control_rate_hz)
         motion.on_reading.append(force_stream.on_reading)
-        motion.full_rate_wanted = force_stream.has_subscribers
         previews = PreviewService(hub, built.cameras, rate_hz=settings.camera_rate_hz,
                                   preview_width=settings.preview_width)
         hub.set_cameras_unavailable(previews.unavailable)
@@ -94,6 +93,8 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         hub.publish(runs.initial_part())
         recorder = RecorderService(hub, settings.recordings_dir, motion=motion, previews=previews, force=force_stream,
                                    truth=built.truth, live=_live_sink(settings), replay=built.replay is not None)
+        # every reading at the control rate while a force stream client or a recording wants them
+        motion.full_rate_wanted = lambda: force_stream.has_subscribers() or recorder.recording()
         for service in (motion, previews, runs):
             service.start()
         app.state.settings = settings

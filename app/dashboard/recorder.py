@@ -134,6 +134,11 @@ class RecorderService:
         log.info("recording %s started (%s s at most, %s)", rec_id, body.duration_s, body.image_encoding)
         return self.get(rec_id)  # type: ignore[return-value]
 
+    def recording(self) -> bool:
+        """Whether a recording is running (the servos are then read at the control rate, not
+        the resting robot's 20 a second: a recording keeps every reading)."""
+        return self._active is not None
+
     def get(self, rec_id: str) -> RecordingPublic | None:
         with self._lock:
             rec = self._records.get(rec_id)
