@@ -152,13 +152,25 @@ class MotionService:
         self._band_request = threading.Event()
         self._path: list[np.ndarray] = []
         """The waypoints still to come of a path being followed."""
-        reading = self.robot.read()  # the robot must answer at start: no server without it
+        reading = self._first_reading()  # the robot must answer at start: no server without it
         self._reading = reading
         self._q_goal = reading.q.copy()
         self._q_set = reading.q.copy()
         self._model = self._model_at(reading.q, moving=False, prev=None)
         self._part: MotionPart | None = None
         self._part = self._make_part(reading)
+
+    START_ATTEMPTS = 5
+    """Readings tried at start before the robot counts as not answering (a lossy bus can fail
+    one transaction, with all its retries, now and then: a server should not fail to start on it)."""
+
+    def _first_reading(self):
+        for attempt in range(self.START_ATTEMPTS - 1):
+            try:
+                return self.robot.read()
+            except TriRodError:  # the driver's "no answer" (RobotDriver.read)
+                time.sleep(0.05)
+        return self.robot.read()
 
     def command_lattice(self) -> tuple[float, np.ndarray] | None:
         """The joint angles the robot's goals reach exactly (:meth:`RobotDriver.command_lattice`)."""
