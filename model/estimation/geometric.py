@@ -276,7 +276,7 @@ def edge_offsets(view: View, pix: np.ndarray, normals: np.ndarray, half_width: n
     g = g / len(strip)
     # the local background: the profile's darker end (a lab's backdrop is not one level)
     q = max(2, int(round(2.0 / h)))
-    base = np.minimum(np.median(g[:, :q], axis=1), np.median(g[:, -q:], axis=1))
+    base = np.minimum(g[:, :q].mean(axis=1), g[:, -q:].mean(axis=1))
     g = g - base[:, None]  # (K, S)
     # rough centre: best box of the rod's width near the model (within a half width and 3 px)
     wbox = np.maximum(np.rint(2.0 * half_width / h).astype(int), 2)
@@ -349,7 +349,7 @@ class FineResiduals:
     sigmas: tuple = ()  # per camera, the blur the precise measurement held [px] (None: not measured)
 
 
-PRECISE_REANCHOR_PX = 0.1
+PRECISE_REANCHOR_PX = 0.3
 """A precise measurement is made again at the solution until the model moved less than this [px]."""
 PRECISE_EVERY = 3
 """In a precise measurement, one node in this many has its profile fitted; the others take
@@ -411,7 +411,7 @@ def _precise_offsets(view: View, pix: np.ndarray, nrm: np.ndarray, hw: np.ndarra
     return off, wid, ok & use
 
 
-BLUR_NODES = 160
+BLUR_NODES = 64
 """Nodes per camera on which :func:`blur_sigmas` fits the blur."""
 
 
@@ -449,7 +449,7 @@ def _profile_blur(view, pix, nrm, hw, window, strip):
         g = g + sample_bilinear(view.grey, (pix + o * tang)[:, None, :] + s[None, :, None] * nrm[:, None, :])
     g = g / len(strip)
     q = max(2, int(round(2.0 / h)))
-    g = g - np.minimum(np.median(g[:, :q], axis=1), np.median(g[:, -q:], axis=1))[:, None]
+    g = g - np.minimum(g[:, :q].mean(axis=1), g[:, -q:].mean(axis=1))[:, None]
     fit = _fit(g, s, np.zeros(len(pix)), 2.0 * hw, view.noise / math.sqrt(len(strip)), reach=4.0, free_sigma=True)
     return fit.centre, fit.width, fit.ok, fit.sigma
 

@@ -121,7 +121,7 @@ def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: floa
     top = cv2.subtract(img, opened)
     sig = max(0.45 * rod_px, 0.7)
     blurred = cv2.GaussianBlur(top, (0, 0), sig)
-    sub = top[::2, ::2]
+    sub = top[::4, ::4]
     spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
     thr = max(6.0 * spread, 5.0 * noise, 2.0)
     # the curvature and the side test only where the top-hat is bright (a few % of the pixels)

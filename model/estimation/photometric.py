@@ -174,6 +174,7 @@ def refine_force(
     cache: dict | None = None,
     shifts: list[np.ndarray] | None = None,
     light: bool = True,
+    light_steps: int = 2,
 ) -> PhotometricResult | None:
     """Gauss-Newton on the pixel intensities over the free force components of ``params``.
 
@@ -182,7 +183,8 @@ def refine_force(
     ``model_gain`` then says how the estimate follows an error of those parameters: the
     intensity residuals move by ``grad I_ref . du`` (the same warp Jacobian as the force's).
     ``light``: map the observed intensities through the light map between the reference and
-    these images (module docstring); False: the same light is assumed.
+    these images (module docstring); False: the same light is assumed. ``light_steps``: fit it
+    at the first this many iterates (a tracked frame, started at the last estimate: 1).
     """
     q = np.asarray(ref_eq.q, float)
     key = ("photometric", sampling, config, round(extra_px, 6))
@@ -232,7 +234,7 @@ def refine_force(
                 dus[ci] = np.ascontiguousarray(mv.dpix[ci].reshape(-1, 2, x.size))
             e = np.empty(band.t.size)
             Jc = np.empty((band.t.size, x.size))
-            if light and it < 2:  # the light map, at the start and after the first step
+            if light and it < light_steps:  # the light map, at the start and after the first step
                 _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
                            band.origin, raw[ci], e, Jc)
                 observed[ci] = _map_light(raw[ci], raw[ci] - e, lbasis[ci], huber_sigmas, light_maps, ci)
@@ -320,7 +322,8 @@ def _map_light(observed: np.ndarray, warped_ref: np.ndarray, basis: np.ndarray, 
         except np.linalg.LinAlgError:
             return observed
         res = r0 - A @ coef
-        s = 1.4826 * float(np.median(np.abs(res - np.median(res)))) + 1e-9
+        sub = res[:: max(1, res.size // 2000)]  # the scale from a sample: a median of 36k costs 2 ms
+        s = 1.4826 * float(np.median(np.abs(sub - np.median(sub)))) + 1e-9
         w = np.minimum(1.0, huber_sigmas * s / np.maximum(np.abs(res), 1e-12))
     gain = 1.0 + basis @ coef[:3]
     if np.min(gain) < 0.2:
