@@ -562,9 +562,8 @@ def track_tared_force(obs: Observation, config: RobotConfig, reference: JointEst
     # (every ``full_every``) takes it anew
     unit = last.details.get("unit_model_gain") if u is not None else None
     T = _displacement_derivatives(reference, config, sampling) if u is not None and unit is None else None
-    # (the light map once: the frame starts at the last estimate, where the warp is right)
     ph = refine_force(obs, reference.tare["obs"], config, params, x0, reference.equilibrium, sel,
-                      sampling=sampling, cache=reference.tare["cache"], shifts=_unit_shifts(T), light_steps=1)
+                      sampling=sampling, cache=reference.tare["cache"], shifts=_unit_shifts(T))
     if ph is not None and unit is not None:
         ph = replace(ph, model_gain=unit)
     if ph is None or not ph.converged or ph.rms_dn > TRACK_RMS_GROWTH * float(baseline_rms_dn):

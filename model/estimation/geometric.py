@@ -349,7 +349,7 @@ class FineResiduals:
     sigmas: tuple = ()  # per camera, the blur the precise measurement held [px] (None: not measured)
 
 
-PRECISE_REANCHOR_PX = 0.3
+PRECISE_REANCHOR_PX = 0.15
 """A precise measurement is made again at the solution until the model moved less than this [px]."""
 PRECISE_EVERY = 3
 """In a precise measurement, one node in this many has its profile fitted; the others take
