@@ -15,11 +15,12 @@ Cases (``--case NAME``, repeatable; default all):
 - ``coverage``: whether the 95 % intervals are honest (below);
 - ``lab``: the estimators on lab scenes, the clean twin beside (``bench/estimation_lab.py``);
 - ``failures``: cases that must be reported unreliable, counted (goal 0 reliable): a
-  calibration file of other cameras, a rod masked out in one view, a foreign object (a
-  hand-sized bright blob) across the rods, force estimated at joints 3 deg off, a loaded
-  image given as the unloaded reference, images of the parallel-clamps robot estimated
-  with the default configuration (and the reverse); plus the same configurations without a
-  fault (controls, which should be reliable).
+  calibration file of other cameras, force estimated at joints 3 deg off, a loaded image
+  given as the unloaded reference, images of the parallel-clamps robot estimated with the
+  default configuration (and the reverse); a rod masked out in one view and a foreign object
+  (a hand-sized bright blob) across the rods, which the estimate may do without (reliable
+  only when right, with a note: goal 0 reliable but wrong); plus the same configurations
+  without a fault (controls, which should be reliable).
 
 The paper case, for every seed: draw the mismatched twin; calibrate the nominal model from images at
 configurations other than the test ones (joint offsets and camera poses from five unloaded
@@ -585,8 +586,11 @@ def _table_coverage(merged: dict) -> str:
 
 # --- failures that must say so (case "failures") ------------------------------------------------
 
-FAILURES = ("other_cameras", "rod_masked", "foreign_object", "force_joints_3deg_off", "loaded_reference",
-            "wrong_config", "wrong_config_reverse")
+FAILURES = ("other_cameras", "force_joints_3deg_off", "loaded_reference", "wrong_config", "wrong_config_reverse")
+"""Faults an estimate must be called unreliable for."""
+LOST_PARTS = ("rod_masked", "foreign_object")
+"""A part of a rod lost in one view: the estimate uses the rest (issue 22), and must be right
+when it is called reliable, with a note naming the camera and the rod."""
 FAILURE_MASS_G = 50.0
 
 
@@ -635,7 +639,7 @@ def run_failures(seed: int, *, quick: bool, log, cache: dict) -> dict[str, Any]:
     rng = np.random.default_rng([seed, 4242])
     n = 2 if quick else 6
     qs = [np.radians([30.0, 30.0, 30.0]), np.radians([10.0, 25.0, 40.0])] + _uniform_box(rng, twin_pc.config, n - 2)
-    out = {k: [] for k in FAILURES + ("control_joints", "control_force")}
+    out = {k: [] for k in FAILURES + LOST_PARTS + ("control_joints", "control_force")}
     fz = np.array([0.0, 0.0, -FAILURE_MASS_G * 1e-3 * G])
 
     def record(kind, est, extra=None):
@@ -652,10 +656,12 @@ def run_failures(seed: int, *, quick: bool, log, cache: dict) -> dict[str, Any]:
         rod, cam_i = k % 3, k % len(cams)
         masked = list(ims)
         masked[cam_i] = mask_rod(ims[cam_i], twin.cameras[cam_i], eq, rod)
-        record("rod_masked", estimate_joints(masked, cams, cfg))
+        lost = estimate_joints(masked, cams, cfg)
+        record("rod_masked", lost, {"error_deg": np.abs(np.degrees(lost.q - qt)).tolist(), "notes": list(lost.notes)})
         blob = list(ims)
         blob[cam_i] = foreign_object(ims[cam_i], twin.cameras[cam_i], eq, rod, rng)
-        record("foreign_object", estimate_joints(blob, cams, cfg))
+        lost = estimate_joints(blob, cams, cfg)
+        record("foreign_object", lost, {"error_deg": np.abs(np.degrees(lost.q - qt)).tolist(), "notes": list(lost.notes)})
         off = np.array(good.q, float)
         j = k % 3
         off[j] = off[j] + math.radians(3.0) if off[j] < math.radians(45.0) else off[j] - math.radians(3.0)
@@ -674,9 +680,14 @@ def run_failures(seed: int, *, quick: bool, log, cache: dict) -> dict[str, Any]:
 
 def _merge_failures(runs: list[dict]) -> dict[str, Any]:
     res = {}
-    for key in FAILURES + ("control_joints", "control_force"):
+    for key in FAILURES + LOST_PARTS + ("control_joints", "control_force"):
         items = [c for run in runs for c in run["cases"][key]]
         res[key] = {"n": len(items), "reported_reliable": int(sum(c["reliable"] for c in items))}
+        if key in LOST_PARTS:
+            wrong = [c for c in items if max(c["error_deg"]) > RECOVERED_DEG]
+            res[key].update({"wrong": len(wrong), "reliable_but_wrong": int(sum(c["reliable"] for c in wrong)),
+                             "with_notes": int(sum(bool(c["notes"]) for c in items)),
+                             "error_max_deg": float(max(max(c["error_deg"]) for c in items)) if items else None})
     res["failures_reported_reliable"] = int(sum(res[k]["reported_reliable"] for k in FAILURES))
     res["failures_n"] = int(sum(res[k]["n"] for k in FAILURES))
     return res
