@@ -4,8 +4,11 @@ Labs (``LABS``; ``--quick``: 2), each a twin seed with its own room (:func:`mode
 draw_lab_scene`: fabric, servos, screws, cables, objects, light and its drift, motion blur and
 JPEG in some) and its own cameras: the paper's (2560 x 1920) in even labs, webcam-class ones
 (1280 x 720 to 1920 x 1080, 60 to 70 deg) in odd ones. The robot and cameras are the nominal
-ones (``perturb=False``): the images alone are measured, as an outside renderer of the default
-robot would make them; the model's mismatch and its calibration are the other cases' subject.
+ones (``perturb=False``), as an outside renderer of the default robot would make them; each lab
+first calibrates its model from its own images (``calibrate_model`` at the paper case's five
+unloaded configurations and three 50 g loads, under the lab's first light), as a lab does, and
+every estimate uses that calibration and the uncertainty it left (so a camera knocked after it
+is weighed against what the calibration could not pin down).
 Per lab ``SCENES_PER_LAB`` scenes, each at joints drawn over the whole box and a 3-D load
 (fz 0.09 to 0.633 N down, up to 0.1 N sideways), a finger or a cable in front of a rod in
 ``OCCLUDED_SHARE`` of them:
@@ -45,9 +48,22 @@ OCCLUDED_SHARE = 0.4
 RIGHT_JOINT_DEG = 0.5
 RIGHT_FORCE_N = 0.010
 WEBCAM_SIZES = ((1280, 720), (1600, 900), (1920, 1080))
-OPTIONS = GeomOptions(calibrated=True)
-"""The twin's robot and cameras are the model's exactly: as a lab's model after its calibration
-(so a camera's motion of 0.07 deg counts as a knock)."""
+CALIB_Q_DEG = ((0, 0, 0), (25, 5, 15), (10, 30, 20), (35, 20, 5), (15, 15, 40))
+CALIB_LOAD_Q_DEG = ((25, 5, 15), (10, 30, 20), (35, 20, 5))
+CALIB_MASS_G = 50.0
+
+
+def lab_calibration(twin, room, layers, seed: int):
+    """The model calibrated from the lab's own images (its first light, no occluder)."""
+    from model.estimation import calibrate_model
+
+    frames = [(lab_images(twin, room, np.radians(q), rng=[seed, 1000 + i], layers=layers, occluders=False),
+               np.radians(q)) for i, q in enumerate(CALIB_Q_DEG)]
+    fc = np.array([0.0, 0.0, -CALIB_MASS_G * 1e-3 * 9.81])
+    pairs = [(lab_images(twin, room, np.radians(q), rng=[seed, 2000 + i], layers=layers, occluders=False),
+              lab_images(twin, room, np.radians(q), fc, rng=[seed, 3000 + i], layers=layers, occluders=False),
+              np.radians(q), fc) for i, q in enumerate(CALIB_LOAD_Q_DEG)]
+    return calibrate_model(frames, pairs, twin.nominal_cameras, DEFAULT_CONFIG)
 
 
 def lab_cameras(lab: int, rng: np.random.Generator) -> tuple[str, list]:
@@ -76,7 +92,12 @@ def run_lab(lab: int, *, seed0: int, scenes: int, log) -> list[dict[str, Any]]:
     twin = make_twin(seed, nominal_cameras=cams, perturb=False)
     room = draw_lab_scene(seed, twin.config)
     layers = lab_layers(twin, room)
-    nominal = list(twin.nominal_cameras)
+    t0 = time.perf_counter()
+    cal = lab_calibration(twin, replace(room, occluders=()), layers, seed)
+    config, nominal = cal.config, list(cal.cameras)
+    options = GeomOptions(model_uncertainty=cal.uncertainty)
+    log(f"lab {lab} ({kind}): calibrated in {time.perf_counter() - t0:.1f} s, RMS {cal.rms_px:.2f} px, "
+        f"offsets {np.round(cal.joint_offsets_deg, 3)} deg")
     rows = []
     for k in range(scenes):
         q = _uniform_q(rng, twin.config)
@@ -99,10 +120,10 @@ def run_lab(lab: int, *, seed0: int, scenes: int, log) -> list[dict[str, Any]]:
                 unloaded = twin_images(twin, q, rng=noise + 2, equilibrium=eq0)
                 loaded = twin_images(twin, q, f, rng=noise + 3, equilibrium=eqf)
             t = time.perf_counter()
-            j = estimate_joints(unloaded, nominal, DEFAULT_CONFIG, options=OPTIONS)
+            j = estimate_joints(unloaded, nominal, config, options=options)
             tj = time.perf_counter() - t
             t = time.perf_counter()
-            fe = estimate_force(loaded, nominal, DEFAULT_CONFIG, j.q, reference=j, options=OPTIONS)
+            fe = estimate_force(loaded, nominal, config, j.q, reference=j, options=options)
             tf = time.perf_counter() - t
             row[cond] = {
                 "joints_error_deg": np.abs(np.degrees(j.q - q)).tolist(), "joints_reliable": bool(j.reliable),
@@ -122,13 +143,14 @@ def run_lab(lab: int, *, seed0: int, scenes: int, log) -> list[dict[str, Any]]:
         kl[ci] = knocked_layer(layers[ci], knocked[ci], scene, ci, twin.optics[ci].light_dir)
         unloaded = lab_images(twin, scene, q, rng=noise + 4, layers=kl, cameras=knocked, equilibrium=eq0, light=0)
         loaded = lab_images(twin, scene, q, f, rng=noise + 5, layers=kl, cameras=knocked, equilibrium=eqf, light=1)
-        jb = estimate_joints(unloaded, nominal, DEFAULT_CONFIG, options=OPTIONS)
-        fb = estimate_force(loaded, nominal, DEFAULT_CONFIG, reference.q, reference=reference, options=OPTIONS)
+        jb = estimate_joints(unloaded, nominal, config, options=options)
+        fb = estimate_force(loaded, nominal, config, reference.q, reference=reference, options=options)
         row["knocked"] = {"camera": cams[ci].name, "angle_deg": math.degrees(angle),
                           "joints_flagged": _moved(jb), "joints_reliable": bool(jb.reliable),
                           "joints_error_deg": np.abs(np.degrees(jb.q - q)).tolist(),
                           "force_flagged": _moved(fb), "force_reliable": bool(fb.reliable),
                           "joints_reasons": list(jb.reasons)[:2], "force_reasons": list(fb.reasons)[:2]}
+        row["calibration_rms_px"] = cal.rms_px
         rows.append(row)
         lab_j = row["lab"]
         log(f"lab {lab} ({kind}) scene {k}: joints {np.round(lab_j['joints_error_deg'], 3)} deg "
