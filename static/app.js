@@ -50,12 +50,16 @@ class JointControl {
   constructor(i, root) {
     this.i = i;
     this.slider = root.querySelector(".slider");
+    this.rail = root.querySelector(".rail");  // the thumb's centre travels on it (inset by half a thumb)
     this.thumb = root.querySelector(".thumb");
     this.band = root.querySelector(".band");
     this.goalMark = root.querySelector(".goal");
     this.box = root.querySelector("input");
-    root.querySelector("label").textContent = "q" + (i + 1);
+    const label = root.querySelector("label");
+    label.textContent = "q" + (i + 1);
     this.slider.id = "q" + i; this.box.id = "n" + i;
+    label.htmlFor = this.box.id;  // the number box's visible label (the unit, deg, is in the card's title)
+    this.box.setAttribute("aria-label", "joint " + (i + 1) + " [deg]");
     this.slider.setAttribute("aria-label", "joint " + (i + 1) + " [deg]");
     this.lo = 0; this.hi = 90; this.value = 0; this.touched = 0; this.drag = null;
     this.thumb.addEventListener("pointerdown", (e) => this.down(e));
@@ -95,7 +99,7 @@ class JointControl {
       d.decided = true;
     }
     e.preventDefault();
-    const w = this.slider.getBoundingClientRect().width;
+    const w = this.rail.getBoundingClientRect().width;
     this.set(d.v0 + dx / w * (this.hi - this.lo));
     this.touched = Date.now();
     commandJoint(this.i, this.value);
@@ -187,8 +191,24 @@ for (const b of document.querySelectorAll(".jog button")) {
 const CORRECTED_TITLE = "close the loop: the cameras measure the sphere after each move and the goal is corrected";
 const UNREGISTERED_NOTE = ". Camera poses not registered to the robot: the sphere lands 0.2 to 0.4 mm off " +
   "(0.03 mm once the cameras are calibrated with the board on its fixture, in the Calibration card)";
+// Where an empty target box puts the sphere: for a camera-corrected Go the cameras' latest
+// measurement while it is of the present pose (the loop then works in the cameras' frame), else
+// where the model puts it at the present joints (an open-loop move works in the model's).
+function targetBase(s) {
+  const m = s && s.platform.measured;
+  if (m && !m.stale && $("corrected").checked) return { mm: m.position_m.map((v) => v * 1000), what: "the cameras' measurement" };
+  return { mm: s ? s.platform.position_m.map((v) => v * 1000) : [NaN, NaN, NaN], what: "where the model puts the sphere at the present joints" };
+}
+function showTargetBase(s) {
+  const base = targetBase(s);
+  ["tx", "ty", "tz"].forEach((id, k) => {
+    setProp($(id), "placeholder", base.mm[k].toFixed(1));
+    setProp($(id), "title", `target ${"xyz"[k]} [mm]; empty: ${base.what}`);
+  });
+}
+$("corrected").addEventListener("change", () => showTargetBase(state));
 $("btn-go").addEventListener("click", () => {
-  const here = state ? state.platform.position_m.map((v) => v * 1000) : [NaN, NaN, NaN];
+  const here = targetBase(state).mm;
   const p = ["tx", "ty", "tz"].map((id, k) => ($(id).value.trim() === "" ? here[k] : parseFloat($(id).value)));
   if (p.some((v) => !Number.isFinite(v))) { platformMessage("enter x, y and z in mm"); return; }
   if (isStopped()) { platformMessage(STOPPED_TEXT); return; }
@@ -277,8 +297,8 @@ function render(s) {
   setProp($("corrected").parentElement, "title", CORRECTED_TITLE + (s.cameras.registered ? "" : UNREGISTERED_NOTE));
   setText($("q-present"), fmt(s.joints.present_rad, DEG, 1) + " °");
   setProp($("q-stale"), "hidden", !s.joints.stale);
-  setText($("s-pos"), fmt(s.platform.position_m, 1000, 2) + " mm");
-  ["tx", "ty", "tz"].forEach((id, k) => setProp($(id), "placeholder", (s.platform.position_m[k] * 1000).toFixed(1)));
+  renderSphere(s);
+  showTargetBase(s);
   if (s.simulation) setProp($("sim-fz"), "placeholder", s.simulation.force_n[2].toFixed(3));
   document.body.classList.toggle("stopped", stopped);
   for (const el of document.querySelectorAll(".moves")) setProp(el, "disabled", stopped);
@@ -302,6 +322,19 @@ function render(s) {
   }
 }
 
+// The sphere's two positions, named: the model's at the present joints (always) and the cameras'
+// latest measurement (a camera-corrected Go's), with their difference while both are of this pose.
+function renderSphere(s) {
+  setText($("s-pos"), fmt(s.platform.position_m, 1000, 2) + " mm");
+  const m = s.platform.measured;
+  setText($("s-meas"), !m ? "not measured yet: a Go with camera-corrected checked measures it" :
+    `${fmt(m.position_m, 1000, 2)} mm at ${clock(m.captured_at)}` + (m.stale ? " (stale: the robot moved since)" : ""));
+  $("s-meas").classList.toggle("stale", !!(m && m.stale));
+  const d = m && !m.stale && m.model_minus_measured_m;
+  setProp($("row-diff"), "hidden", !d);
+  if (d) setText($("s-diff"), `${(1000 * m.model_distance_m).toFixed(2)} mm (${fmt(d, 1000, 2)})`);
+}
+
 function renderEstimates(s) {
   const e = s.estimates;
   const qe = e.joints;
@@ -313,12 +346,13 @@ function renderEstimates(s) {
   if (fe) {
     const n = fe.force_norm_n;
     const sn = fe.force_std_n ? 2 * Math.sqrt(fe.force_n.reduce((a, v, i) => a + (v / Math.max(n, 1e-12) * fe.force_std_n[i]) ** 2, 0)) : null;
-    setText(pill, `F ${n.toFixed(3)}` + (sn !== null ? ` ± ${sn.toFixed(3)}` : "") + " N");
+    setText(pill, `|F| ${n.toFixed(3)}` + (sn !== null ? ` ± ${sn.toFixed(3)}` : "") + " N");
     setProp(pill, "className", "pill " + (!fe.reliable ? "bad" : e.force_stale ? "stale" : "warn"));
-    setProp(pill, "title", (e.force_stale ? "stale: the robot moved since these images. " : "") + (fe.reliable ? "" : fe.message));
+    setProp(pill, "title", "the latest estimated force on the sphere, |F| ± 2 sigma" +
+      (e.force_stale ? "; stale: the robot moved since these images" : "") + (fe.reliable ? "" : "; " + fe.message));
     setText($("s-force"), `(${pm(fe.force_n, fe.force_std_n, 1, 3)}) N` + (fe.tared ? `, tared on ${fe.reference_run_id}` : ", untared") +
       (fe.reliable ? "" : " (unreliable)"));
-  } else { setText(pill, "F -"); setProp(pill, "className", "pill"); setText($("s-force"), "-"); }
+  } else { setText(pill, "no force estimate"); setProp(pill, "className", "pill"); setText($("s-force"), "-"); }
   $("s-force").classList.toggle("stale", !!(fe && e.force_stale));
   // what the images lacked that the estimates did without (the estimate used the rest)
   const notes = [...((qe && qe.notes) || []), ...((fe && fe.notes) || [])];
@@ -574,7 +608,7 @@ function startReplay(file) {
   setProp($("replay-file"), "title", `a replay of ${file}: nothing commands a robot`);
   // a replay commands no robot: its motion controls go
   for (const id of ["btn-stop", "btn-record", "sim-row"]) $(id).hidden = true;
-  for (const el of document.querySelectorAll("#card-joints .joint, #card-joints .jog, #card-joints .target")) el.hidden = true;
+  for (const el of document.querySelectorAll("#card-joints .joint, #card-joints .sub, #card-joints .jog, #card-joints .target")) el.hidden = true;
   setText($("joint-msg"), "a replay: the joints are those of the recording");
   $("replay-play").addEventListener("click", async () => {
     const s = await api("GET", "/api/replay");

@@ -28,6 +28,60 @@
   };
   const f = (v, n) => (v === null || v === undefined ? "-" : v.toFixed(n));
 
+  // ------------------------------------------------------------ the calibration in use
+  // What the card says before anything is opened (and after a reload): which camera and model
+  // calibration is in use, when it was made and the quality it reached.
+  let inUse = null;
+  const when = (t) => new Date(t * 1000).toLocaleString([], { dateStyle: "medium", timeStyle: "short" });
+  const made = (x) => (x.made_at ? `made ${when(x.made_at)}` : x.file_saved_at ? `file saved ${when(x.file_saved_at)} (when made: not recorded)` : "");
+  function camerasText(c) {
+    const rms = c.rms_px ? "reprojection RMS " + c.rms_px.map((v, k) => `${c.cameras[k] || k} ${f(v, 3)} px`).join(", ") : "";
+    const what = {
+      board: `calibrated with a printed board (${c.board || "board"}), on the reference fixture`,
+      refined: "poses refined on the rods by a model calibration" + (c.run_id ? ` (run ${c.run_id})` : ""),
+      nominal: "the nominal cameras (not calibrated)",
+      file: "from a file that does not say how it was made",
+    }[c.kind];
+    const quality = [c.kind === "refined" && c.fit_rms_px !== null ? `fit RMS ${f(c.fit_rms_px, 3)} px` : "",
+      rms ? (c.kind === "refined" ? "intrinsics' " : "") + rms : ""].filter(Boolean).join("; ");
+    const reg = c.registered ? "registered to the robot's frame" :
+      "not registered to the robot's frame (the sphere is measured 0.2 to 0.4 mm off; calibrate with the board on its fixture)";
+    return [what, made(c), quality, reg, c.warnings.length ? "warnings: " + c.warnings.join("; ") : "", c.source]
+      .filter(Boolean).join("\n");
+  }
+  function modelText(m) {
+    if (!m.calibrated) return ["nominal parameters (design.md), not calibrated", m.source].join("\n");
+    const res = m.joint_error_rms_deg_after !== null ?
+      `joints error RMS ${f(m.joint_error_rms_deg_before, 3)}° before, ${f(m.joint_error_rms_deg_after, 3)}° after` +
+      (m.held_out_error_max_deg_after !== null ? `; held-out pose ${f(m.held_out_error_max_deg_before, 3)}° before, ${f(m.held_out_error_max_deg_after, 3)}° after` : "") +
+      (m.fit_rms_px !== null ? `; fit RMS ${f(m.fit_rms_px, 3)} px` : "") : "residuals: not recorded";
+    const fit = `joint offsets ${m.joint_offsets_deg.map((v) => v.toFixed(3)).join(", ")}°, EI scale ${f(m.stiffness_scale, 4)}` +
+      (m.stiffness_calibrated === false ? " (no load: unchanged)" : m.mass_g !== null ? ` (with ${m.mass_g} g)` : "");
+    return ["calibrated" + (m.run_id ? ` by the model calibration run ${m.run_id}` : ""), made(m), res, fit, m.source]
+      .filter(Boolean).join("\n");
+  }
+  function shortText(u) {
+    const c = u.cameras, m = u.model;
+    const cam = { board: "board-calibrated", refined: "poses refined on the rods", nominal: "nominal", file: "from a file" }[c.kind] +
+      (c.made_at ? " " + when(c.made_at) : "") + (c.rms_px && c.rms_px.length ? `, RMS ${Math.max(...c.rms_px.map((v) => v || 0)).toFixed(2)} px` : "");
+    const mod = !m.calibrated ? "nominal" : "calibrated" + (m.made_at ? " " + when(m.made_at) : "") +
+      (m.joint_error_rms_deg_after !== null ? `, joints error ${f(m.joint_error_rms_deg_after, 2)}°` : "");
+    return `in use: cameras ${cam}; model ${mod}`;
+  }
+  function renderInUse(u) {
+    inUse = u;
+    $("cal-in-use").replaceChildren(
+      el("tr", {}, el("th", { textContent: "cameras" }), el("td", { textContent: camerasText(u.cameras) })),
+      el("tr", {}, el("th", { textContent: "model" }), el("td", { textContent: modelText(u.model) })));
+    summary();
+  }
+  function summary() {  // the card's line while it is collapsed: what runs, else what is in use
+    const active = run && ["running", "waiting"].includes(run.status);
+    const open = session && !["saved", "discarded"].includes(session.status);
+    $("cal-summary").textContent = active ? `model: ${run.phase}` : open ? `cameras: ${session.views.length} views` :
+      inUse ? shortText(inUse) : "";
+  }
+
   // ------------------------------------------------------------ camera calibration session
   let session = null, busy = false;
   function camMessage(text) { $("cal-msg").textContent = text; }
@@ -42,7 +96,7 @@
     $("cal-run").disabled = !open || working || s.views.length < s.min_views || s.needs_reference;
     $("cal-save").disabled = !open || working || s.status !== "calibrated";
     $("cal-discard").disabled = !open;
-    if (!s) { $("cal-views").replaceChildren(); $("cal-report").replaceChildren(); return; }
+    if (!s) { $("cal-views").replaceChildren(); $("cal-report").replaceChildren(); summary(); return; }
     if (!busy) camMessage(s.error ? s.error : s.message);
     const items = s.views.map((v) => {
       const cams = v.cameras.map((c) => el("figure", { className: c.found ? "ok" : "bad" },
@@ -57,6 +111,7 @@
     });
     $("cal-views").replaceChildren(...items);
     $("cal-report").replaceChildren(...(s.report ? renderReport(s) : []));
+    summary();
   }
 
   function table(head, rows) {
@@ -95,7 +150,7 @@
       const s = await fn();
       busy = false;
       renderSession(s && s.status && !["saved", "discarded"].includes(s.status) ? s : null);
-      if (s && s.status === "saved") camMessage("saved: the new camera calibration is in use");
+      if (s && s.status === "saved") { camMessage("saved: the new camera calibration is in use"); refresh(); }
       else if (s && s.status === "discarded") camMessage("discarded: nothing changed");
     } catch (e) {
       busy = false;
@@ -136,7 +191,7 @@
     $("mcal-progress").value = r ? r.progress : 0;
     $("mcal-msg").textContent = r ? (r.error ? "failed: " + r.error : r.message) : "";
     $("mcal-result").replaceChildren(...(r && r.result ? renderResult(r.result) : []));
-    $("cal-summary").textContent = r && active ? `model: ${r.phase}` : session && !["saved", "discarded"].includes(session.status) ? `cameras: ${session.views.length} views` : "";
+    summary();
   }
   function renderResult(res) {
     const out = [el("h4", { textContent: "Residuals before (model in use) and after (calibrated)" })];
@@ -201,11 +256,14 @@
   $("mcal-discard").addEventListener("click", () => runAct(() => request("DELETE", "/api/calibration/model")));
 
   // ------------------------------------------------------------ polling while the card is open
+  // One request that is never a 404: the calibration in use, the open session, the run (each null when none).
   let timer = null;
   async function refresh() {
     try {
-      const [s, r] = await Promise.all([request("GET", "/api/calibration/camera"), request("GET", "/api/calibration/model")]);
-      if (!busy) renderSession(s);
+      const o = await request("GET", "/api/calibration/overview");
+      renderInUse(o.in_use);
+      if (!busy) renderSession(o.camera_session);
+      const r = o.model_run;
       if (r || (run && !["applied", "cancelled"].includes(run.status))) renderRun(r);
     } catch (e) { /* the next poll tries again */ }
   }
@@ -218,4 +276,5 @@
   card.addEventListener("toggle", () => { if (card.open) refresh().then(schedule); else clearTimeout(timer); });
   renderSession(null);
   renderRun(null);
+  refresh();  // what is in use, once at load (the card polls only while open)
 })();

@@ -23,6 +23,11 @@
 //    orbiting the camera stays as fluid as the machine allows. Every callback still runs, in
 //    order, with its frame's timestamp: only its frame may come later.
 //
+// 3. viser's own "Software WebGL rendering detected" notice (its client shows it on such a
+//    renderer) lay over the top-left of the view, over the robot on a tablet: it becomes a one-line
+//    note in the view's bottom-left corner with a 44 px close button, and once closed it stays
+//    closed in this browser (localStorage "trirod_webgl_notice_dismissed").
+//
 // What was decided is in window.__trirodRenderState (read by the tests and the benchmark).
 (() => {
   "use strict";
@@ -149,4 +154,29 @@
   for (const ev of ["pointerdown", "pointermove", "touchstart", "touchmove", "wheel", "keydown"]) {
     window.addEventListener(ev, lift, { capture: true, passive: true });
   }
+
+  // --- 3. the software renderer's notice: a corner, dismissible
+  const NOTICE = "#webgl-software-rendering";  // the id viser's client gives it
+  const DISMISSED = "trirod_webgl_notice_dismissed";
+  const style = document.createElement("style");
+  style.textContent = `
+    .mantine-Notifications-root:has(${NOTICE}) { top:auto !important; bottom:8px !important; left:8px !important; }
+    ${NOTICE} { min-height:44px; max-width:18em; padding-top:0 !important; padding-bottom:0 !important;
+                padding-inline-end:0 !important; opacity:.88; box-shadow:none !important; }
+    ${NOTICE} .mantine-Notification-title { font-size:12px; margin:0; }
+    ${NOTICE} .mantine-Notification-description { display:none; }
+    ${NOTICE} .mantine-Notification-closeButton { width:44px !important; height:44px !important; min-width:44px;
+                                                   min-height:44px; flex:none; }
+    html.trirod-notice-dismissed ${NOTICE} { display:none !important; }`;
+  (document.head || document.documentElement).appendChild(style);
+  let dismissed = false;
+  try { dismissed = window.localStorage.getItem(DISMISSED) === "1"; } catch (e) { dismissed = false; }
+  if (dismissed) document.documentElement.classList.add("trirod-notice-dismissed");
+  state.noticeDismissed = dismissed;
+  document.addEventListener("click", (e) => {
+    const close = e.target instanceof Element && e.target.closest(`${NOTICE} .mantine-Notification-closeButton`);
+    if (!close) return;
+    state.noticeDismissed = true;
+    try { window.localStorage.setItem(DISMISSED, "1"); } catch (err) { /* private mode: closed for this page only */ }
+  }, true);
 })();

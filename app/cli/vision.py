@@ -274,7 +274,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     cameras, report = calibrate_from_detections(detections, board, fixture, names=names, reference=reference,
                                                 view_names=stems[0], options=options)
     rep = report.to_dict()
-    save_cameras(list(cameras), out, calibration=report.file_entry(report_path.name))
+    save_cameras(list(cameras), out, calibration=report.file_entry(report_path.name, made_at=time.time()))
     report_path.write_text(json.dumps(rep, indent=1) + "\n", encoding="utf-8")
     elapsed = time.perf_counter() - t0
     if args.json:

@@ -406,3 +406,78 @@ class ModelCalibrationPublic(Public):
     result: ModelCalibrationResult | None
     error: str
     message: str
+
+
+# --- the calibration in use ------------------------------------------------------------------------
+
+
+class CamerasInUse(Public):
+    """The camera calibration in use: where it comes from, how and when it was made, what quality
+    it reached (from the calibration file's ``calibration`` entry)."""
+
+    source: str
+    """The file it was read from, or the nominal cameras' description."""
+    kind: Literal["board", "refined", "nominal", "file"]
+    """board: a calibration with a printed board on the reference fixture (the page's or
+    ``trirod calibrate cameras``); refined: poses a model calibration refined on the rods;
+    nominal: the simulated setup's nominal cameras; file: a file that does not say how it was made."""
+    registered: bool
+    """The poses are the robot frame's own (a board on the reference fixture placed them)."""
+    made_at: float | None
+    """When it was made [Unix s] (None: not recorded)."""
+    file_saved_at: float | None
+    """When its file was last written [Unix s] (None: no file)."""
+    cameras: list[str]
+    board: str
+    """The board it was made with ('' if none recorded)."""
+    rms_px: list[float | None] | None
+    """Per camera, the board calibration's reprojection RMS [px] (None: not recorded)."""
+    fit_rms_px: float | None
+    """refined: the model calibration fit's edge RMS [px]."""
+    run_id: str | None
+    """refined: the model calibration run that refined the poses."""
+    warnings: list[str]
+    report: str | None
+    """The full report's file name beside the calibration file."""
+
+
+class ModelInUse(Public):
+    """The robot model in use: where it comes from and, after a model calibration, when it was
+    made and the residuals it reached (from the record saved beside the configuration)."""
+
+    source: str
+    calibrated: bool
+    """Joint offsets or the EI scale differ from nominal."""
+    made_at: float | None
+    """When the model calibration was applied [Unix s] (None: nominal, or not recorded)."""
+    file_saved_at: float | None
+    run_id: str | None
+    joint_offsets_deg: Vec3
+    stiffness_scale: float
+    stiffness_calibrated: bool | None
+    """False: the run had no loaded pose (EI scale unchanged). None: not recorded."""
+    mass_g: float | None
+    fit_rms_px: float | None
+    joint_error_rms_deg_before: float | None
+    """The joints error RMS over the fitted poses with the model that was in use before [deg]."""
+    joint_error_rms_deg_after: float | None
+    held_out_error_max_deg_before: float | None
+    held_out_error_max_deg_after: float | None
+    refined_cameras: bool | None
+    uncertainty: bool
+    """The calibration's remaining model uncertainty is in use (the estimates' model covariance)."""
+
+
+class CalibrationInUse(Public):
+    cameras: CamerasInUse
+    model: ModelInUse
+
+
+class CalibrationOverview(Public):
+    """``GET /api/calibration/overview``: the calibration in use, the open camera session and the
+    model calibration run (null when none), in one answer that is never a 404 (the page's card
+    polls it while open)."""
+
+    in_use: CalibrationInUse
+    camera_session: CameraSessionPublic | None
+    model_run: ModelCalibrationPublic | None

@@ -55,7 +55,14 @@ class PositionOutcome(Public):
     message: str
     target_m: Vec3
     measured_m: Vec3 | None
+    """The sphere's centre as the cameras measured it after the last move [m]."""
     error_m: float | None
+    """|target - measured| [m]: how far from the target the cameras see the sphere."""
+    model_m: Vec3 | None = None
+    """The sphere's centre as the model puts it at the joints the run ended at, unloaded [m]
+    (what the state's ``platform.position_m`` shows there): not a measurement."""
+    model_error_m: float | None = None
+    """|target - model| [m]: the model's mismatch, where the cameras measured the sphere on target."""
     open_loop_error_m: float | None
     """|target - measured| after the first (model-only) move [m]."""
     corrections: int

@@ -39,9 +39,37 @@ class JointsState(Public):
     safe_band_deg: list[Interval] = Field(..., min_length=3, max_length=3)
 
 
-class PlatformState(Public):
+class SphereMeasuredState(Public):
+    """The sphere's centre as the cameras measured it: the latest measurement of a vision-corrected
+    positioning (``POST /api/platform/corrected``), each of its moves measured in fresh frames."""
+
     position_m: Vec3
+    captured_at: float
+    """Unix time of the images [s]."""
+    run_id: str
+    target_m: Vec3 | None
+    """The positioning run's target [m]."""
+    q_rad: Vec3
+    """The present joints when the images were taken [rad]."""
+    stale: bool
+    """The robot has moved since (or the calibration changed): the measurement is of another pose."""
+    model_minus_measured_m: Vec3 | None
+    """The model's position (``platform.position_m``) minus this one [m]: the model's mismatch at
+    these joints (None when stale: the two are of different poses)."""
+    model_distance_m: float | None
+    """Length of ``model_minus_measured_m`` [m]."""
+
+
+class PlatformState(Public):
+    """Where the sphere is: two positions, named, never mixed."""
+
+    position_m: Vec3
+    """The sphere's centre as the model puts it at the present joints, unloaded [m]: computed from
+    the servos' readings, not measured (the model in use: nominal until a model calibration)."""
     rotation_vector_rad: Vec3
+    """The model's platform orientation at the present joints [rad]."""
+    measured: SphereMeasuredState | None
+    """The sphere as the cameras last measured it (None: not measured since the server started)."""
 
 
 class ModelState(Public):

@@ -23,7 +23,7 @@ from .hub import Hub
 from .motion import Refused
 from .parts import SetupPart
 from .previews import PreviewService
-from .settings import uncertainty_path
+from .settings import model_record_path, uncertainty_path
 
 log = logging.getLogger("trirod.calibration")
 
@@ -94,12 +94,14 @@ class CalibrationService:
         self.previews.refresh()
         return part
 
-    def set_model(self, config: RobotConfig, data: dict, config_path: Path, uncertainty=None) -> SetupPart:
+    def set_model(self, config: RobotConfig, data: dict, config_path: Path, uncertainty=None,
+                  record: dict | None = None) -> SetupPart:
         """After a confirmed model calibration: the calibrated robot configuration (saved as TOML
         at ``config_path``) and cameras (``{"cameras": [...]}``, checked against the live ones,
         saved as the camera calibration) in use from now on, with ``uncertainty`` (what the
         calibration left of the model's errors, :class:`model.estimation.ModelUncertainty`,
-        saved beside the configuration; None removes it); the files are written atomically.
+        saved beside the configuration; None removes it) and ``record`` (when and how well it
+        was made, saved beside it too; None removes it); the files are written atomically.
         The caller has given the configuration to the motion service first. :class:`Refused`
         changes nothing."""
         cams = self._checked(data, config)
@@ -112,20 +114,28 @@ class CalibrationService:
             save_config(config, tmp_config)
             tmp_cams.write_text(json.dumps(_file_dict(cams, data), indent=2) + "\n", encoding="utf-8")
             u_path = uncertainty_path(config_path)
+            r_path = model_record_path(config_path)
             if uncertainty is not None:
                 tmp_u = u_path.with_suffix(".json.tmp")
                 tmp_u.write_text(json.dumps(uncertainty_to_dict(uncertainty)) + "\n", encoding="utf-8")
+            if record is not None:
+                tmp_r = r_path.with_suffix(".json.tmp")
+                tmp_r.write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
             tmp_config.replace(config_path)
             tmp_cams.replace(self.saved_path)
             if uncertainty is not None:
                 tmp_u.replace(u_path)
             else:
                 u_path.unlink(missing_ok=True)
+            if record is not None:
+                tmp_r.replace(r_path)
+            else:
+                r_path.unlink(missing_ok=True)
             self.uncertainty_path = u_path
             setup = self.hub.setup
             part = replace(setup, config=config, config_source=str(config_path), calibrated=config.calibrated,
                            cameras=tuple(cams), calibration_source=str(self.saved_path), version=setup.version + 1,
-                           model_uncertainty=uncertainty,
+                           model_uncertainty=uncertainty, model_record=record,
                            calibration_entry=_file_dict(cams, data).get("calibration"))
             self.hub.publish(part)
         log.info("robot configuration and cameras replaced by a model calibration (%s, %s)", config_path,

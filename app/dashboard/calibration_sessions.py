@@ -7,8 +7,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from app.contracts.calibration import CameraSessionPublic, ModelCalibrationPublic
+
 from .calibration import CalibrationService
-from .camera_session import CameraCalibrationService
+from .camera_session import CameraCalibrationService, NotFound
 from .hub import Hub
 from .model_calibration import ModelCalibrationService
 from .motion import MotionService
@@ -35,6 +37,18 @@ class CalibrationSessions:
             estimators_unavailable=estimators_unavailable, busy_elsewhere=camera.busy)
         holder["model"] = model
         return cls(camera, model)
+
+    def under_way(self) -> tuple[CameraSessionPublic | None, ModelCalibrationPublic | None]:
+        """The open camera session and the model calibration run, each None when there is none."""
+        try:
+            session = self.camera.current()
+        except NotFound:
+            session = None
+        try:
+            run = self.model.current()
+        except NotFound:
+            run = None
+        return session, run
 
     def close(self) -> None:
         """Cancel what runs (before the motion service and the cameras close)."""

@@ -273,8 +273,8 @@ class CameraCalibrationService:
             s.busy = "saving"
         try:
             # Refused: nothing changed. The entry names the fixture: the poses are the robot frame's own
-            self.calibration.set_cameras(cameras_to_dict(list(cameras),
-                                                         calibration=_finite(report.file_entry(self.report_path.name))))
+            entry = _finite(report.file_entry(self.report_path.name, made_at=time.time()))
+            self.calibration.set_cameras(cameras_to_dict(list(cameras), calibration=entry))
         finally:
             with self._lock:
                 s.busy = ""

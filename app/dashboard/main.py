@@ -76,7 +76,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         built = setup if setup is not None else await asyncio.to_thread(build_setup, settings)
         hub = Hub(SetupPart(built.config, built.config_source, built.config.calibrated, tuple(built.calibration),
                             built.calibration_source, model_uncertainty=built.model_uncertainty,
-                            calibration_entry=built.calibration_entry),
+                            calibration_entry=built.calibration_entry, model_record=built.model_record),
                   camera_count=0 if isinstance(built.cameras, Unavailable) else built.cameras.count,
                   cameras_unavailable=None)
         motion = MotionService(hub, built.robot, rate_hz=settings.control_rate_hz,

@@ -113,6 +113,32 @@ class _Run:
     """The camera file's entry at the start: kept with the cameras when they are not refined."""
 
 
+RECORD_KEYS = ("joint_offsets_deg", "stiffness_scale", "stiffness_calibrated", "force_model_error", "fit_rms_px",
+               "joint_error_rms_deg_before", "joint_error_rms_deg_after", "held_out_error_max_deg_before",
+               "held_out_error_max_deg_after", "rms_px_before", "rms_px_after", "refined_cameras")
+"""What the saved record keeps of a run's result (the residuals it reached)."""
+
+
+def model_record(run: _Run, made_at: float) -> dict:
+    """The record saved beside the calibrated configuration: when it was applied, by which run,
+    with what mass and poses, and the residuals it reached (the calibration card shows it after
+    a restart or a reload)."""
+    result = run.result or {}
+    return {"made_at": float(made_at), "run_id": run.id, "mass_g": float(run.spec.mass_g),
+            "poses": len(run.spec.poses), **{k: result.get(k) for k in RECORD_KEYS}}
+
+
+def camera_entry(run: _Run, record: dict) -> dict | None:
+    """The camera file's ``calibration`` entry after the run: cameras kept as registered keep theirs
+    (the fixture that placed them); poses refined on the rods say so, with what their intrinsics
+    came from (the fixture dropped: they are no longer the robot frame's own)."""
+    if not run.refine_cameras:
+        return run.calibration_entry
+    before = {k: v for k, v in (run.calibration_entry or {}).items() if k != "fixture"}
+    return {"refined_on_rods": {"made_at": record["made_at"], "run_id": run.id, "fit_rms_px": record["fit_rms_px"]},
+            **({"intrinsics_from": before} if before else {})}
+
+
 class ModelCalibrationService:
     """One model calibration run at a time; its result waits for apply or discard."""
 
@@ -228,14 +254,16 @@ class ModelCalibrationService:
                 raise Refused("the calibration in use changed since this run started; run the model calibration "
                               "again")
             cal = run.calibration
-        # cameras kept as registered keep their calibration entry (the fixture that placed them)
-        keep = not run.refine_cameras and run.calibration_entry is not None
-        data = cameras_to_dict(list(cal.cameras), **({"calibration": run.calibration_entry} if keep else {}))
+        made_at = time.time()
+        record = model_record(run, made_at)
+        entry = camera_entry(run, record)
+        data = cameras_to_dict(list(cal.cameras), **({"calibration": entry} if entry is not None else {}))
         check_against_cameras(data["cameras"], self.previews.count, self.previews.frame_size)
         old = self.hub.setup.config
         self._wait(self.motion.set_config(cal.config))
         try:
-            self.calibration.set_model(cal.config, data, self.config_path, uncertainty=cal.uncertainty)
+            self.calibration.set_model(cal.config, data, self.config_path, uncertainty=cal.uncertainty,
+                                       record=record)
         except BaseException:
             self._wait(self.motion.set_config(old))
             raise

@@ -43,7 +43,10 @@ class SetupPart:
     design spread (an uncalibrated model, or cameras calibrated again since)."""
     calibration_entry: dict | None = None
     """The camera calibration file's ``calibration`` entry: how the cameras were calibrated
-    (None: nominal cameras, or poses a model calibration refined on the rods)."""
+    (None: nominal cameras, or a file that does not say)."""
+    model_record: dict | None = None
+    """The model calibration in use: when it was made, by which run, the residuals it reached
+    (:func:`app.dashboard.calibration.model_record`; None: the configuration's file does not say)."""
 
     @property
     def cameras_registered(self) -> bool:
@@ -132,6 +135,23 @@ class EstimateView:
 
 
 @dataclass(frozen=True, eq=False)
+class SphereView:
+    """The sphere's centre as the cameras measured it (a positioning run's latest measurement)."""
+
+    position: np.ndarray
+    """[m]."""
+    captured_at: float
+    """Unix time of the images [s]."""
+    run_id: str
+    q_at_capture: np.ndarray
+    """The present joints when the images were taken [rad] (it is stale once they move)."""
+    target: np.ndarray | None
+    """The run's target [m]."""
+    setup_version: int = 0
+    """The calibration it was measured with (:class:`SetupPart` version): a new one makes it stale."""
+
+
+@dataclass(frozen=True, eq=False)
 class Reference:
     """The unloaded reference of tared force estimates."""
 
@@ -166,6 +186,8 @@ class RunsPart:
     message: str
     message_time: float
     estimators_unavailable: str | None
+    sphere: SphereView | None = None
+    """The cameras' latest measurement of the sphere (None: none yet)."""
 
 
 @dataclass(frozen=True, eq=False)

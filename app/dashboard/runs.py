@@ -37,7 +37,7 @@ from .force import ForceStream
 from .hub import Hub
 from .interfaces import Capture
 from .motion import MotionService, Refused
-from .parts import FORCE_HISTORY, GOAL_TOLERANCE, EstimateView, Reference, RunsPart, ro
+from .parts import FORCE_HISTORY, GOAL_TOLERANCE, EstimateView, Reference, RunsPart, SphereView, ro
 from .path_check import fmt_deg
 from .previews import PreviewService
 from .store import INTERRUPTED_MESSAGE, RunStore
@@ -378,6 +378,8 @@ class RunService:
             done_steps[0] += 1
             if not est.reliable:
                 raise NotConverged(f"the sphere was not found reliably in the images ({est.message})")
+            self._publish(sphere=SphereView(ro(est.position), capture.time, job.run.id, ro(q_at),
+                                            ro(req.target_m), self.hub.setup.version))
             return np.asarray(est.position, dtype=float)
 
         start = solve(config, np.asarray(self.hub.motion.q_present), force)
@@ -386,10 +388,14 @@ class RunService:
                                      initial=start if start.converged else None,
                                      joint_step=None if lattice is None else lattice[0],
                                      joint_origin=None if lattice is None else lattice[1])
+        model_m = self._model_here() if res.steps else None
         outcome = PositionOutcome(
             success=res.success, message=res.message, target_m=vec(res.target),
             measured_m=vec(res.measured) if np.all(np.isfinite(res.measured)) else None,
-            error_m=finite_or_none(res.error), open_loop_error_m=finite_or_none(res.open_loop_error),
+            error_m=finite_or_none(res.error),
+            model_m=vec(model_m), model_error_m=None if model_m is None else
+            float(np.linalg.norm(model_m - np.asarray(res.target))),
+            open_loop_error_m=finite_or_none(res.open_loop_error),
             corrections=res.corrections,
             steps=[PositionStep(goal_m=vec(st.goal), q_rad=vec(st.q), measured_m=vec(st.measured), error_m=st.error)
                    for st in res.steps])
@@ -397,6 +403,16 @@ class RunService:
         self._save(job, status="done" if res.success else "failed", phase="finished", position_outcome=outcome,
                    iterations=len(res.steps), progress=1.0, message="" if res.success else res.message,
                    timings=RunTimings(**timings), finished_at=time.time())
+
+    def _model_here(self) -> np.ndarray | None:
+        """The sphere's centre as the model puts it at the present joints, unloaded [m] (the
+        state's ``platform.position_m``, solved here so the outcome does not wait for the motion
+        service's next part); None if the model does not solve there."""
+        try:
+            eq = solve(self.hub.setup.config, np.asarray(self.hub.motion.q_present, dtype=float))
+        except TriRodError:
+            return None
+        return np.asarray(eq.platform_position, dtype=float) if eq.converged else None
 
     def _check(self, job: _Job) -> None:
         if job.cancel.is_set():
@@ -591,8 +607,10 @@ def estimation_joints(frames, setup, record) -> JointEstimate:
 def _finished_message(run: Run) -> str:
     if run.kind == "position" and run.position_outcome is not None:
         o = run.position_outcome
-        err = "" if o.error_m is None else f", {o.error_m * 1e3:.3f} mm from the target"
-        return f"positioning run {run.id} {run.status}: {o.message}{err}"
+        err = "" if o.error_m is None else f"; the cameras measure the sphere {o.error_m * 1e3:.3f} mm from the target"
+        model = "" if o.model_error_m is None or o.error_m is None else \
+            f", the model at the present joints puts it {o.model_error_m * 1e3:.2f} mm away (the model's mismatch)"
+        return f"positioning run {run.id} {run.status}: {o.message}{err}{model}"
     if run.status == "done":
         r = run.result
         what = "" if r is None else (f"|F| = {r.force_norm_n:.3f} N" if r.force_n is not None

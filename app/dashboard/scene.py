@@ -38,6 +38,10 @@ ARM_RGB = _rgb(90, 100, 120)
 GHOST_RGB = _rgb(70, 150, 255)
 STALE_RGB = _rgb(130, 130, 140)
 FORCE_RGB = _rgb(235, 60, 40)
+MEASURED_RGB = _rgb(60, 220, 120)
+"""The sphere as the cameras measured it: a green wireframe of the sphere's size."""
+LABEL_GAP_M = 0.004
+"""The sphere's labels sit this far above (measured) and below (model) its surface [m]."""
 FORCE_SCALE_M_PER_N = 0.20
 """Arrow length per newton of estimated force [m/N] (0.3 N draws a 60 mm arrow)."""
 FORCE_ARROW_MAX_M = 0.10
@@ -75,6 +79,18 @@ def force_label(force: np.ndarray, std: np.ndarray | None, *, stale: bool, relia
     return text
 
 
+MODEL_LABEL = "model at the present joints"
+
+
+def measured_label(measured) -> str:
+    """What the measured sphere's label says: whose position it is and how far the model's is."""
+    if measured.stale:
+        return "measured by the cameras (stale: the robot moved)"
+    if measured.model_distance_m is None:
+        return "measured by the cameras"
+    return f"measured by the cameras: the model is {measured.model_distance_m * 1e3:.2f} mm off"
+
+
 class SceneView:
     """All viser handles of the dashboard, and the thread that keeps them current."""
 
@@ -109,6 +125,13 @@ class SceneView:
                                          colors=ROD_RGB, thickness=0.002)
         self.sphere = sc.add_icosphere("/robot/sphere", radius=cfg.platform_radius, color=(225, 170, 60),
                                        cast_shadow=False, receive_shadow=False)
+        # the two positions of the sphere, named: the model's (the solid sphere) and the cameras'
+        self.radius = float(cfg.platform_radius)
+        self.measured = sc.add_icosphere("/measured/sphere", radius=cfg.platform_radius * 1.02, color=MEASURED_RGB,
+                                         wireframe=True, subdivisions=2, cast_shadow=False, receive_shadow=False,
+                                         visible=False)
+        self.measured_label = sc.add_label("/measured/label", "", visible=False, anchor="bottom-center")
+        self.model_label = sc.add_label("/robot/sphere_label", MODEL_LABEL, visible=False, anchor="top-center")
         self.ghost = sc.add_line_segments("/estimate/rods", points=np.zeros((n_seg, 2, 3), np.float32),
                                           colors=GHOST_RGB, thickness=0.0009, visible=False)
         self.force_arrow = sc.add_arrows("/estimate/force", points=np.zeros((1, 2, 3), np.float32),
@@ -122,9 +145,10 @@ class SceneView:
             self.show_ghost = gui.add_checkbox("Estimated shape", initial_value=True)
             self.show_force = gui.add_checkbox("Force arrow", initial_value=True)
             self.show_cameras = gui.add_checkbox("Cameras", initial_value=True)
+            self.show_measured = gui.add_checkbox("Measured sphere", initial_value=True)
             self.force_source = gui.add_dropdown("Arrow shows", options=("vision", "fused", "currents"),
                                                  initial_value="vision")
-        for box in (self.show_ghost, self.show_force, self.show_cameras, self.force_source):
+        for box in (self.show_ghost, self.show_force, self.show_cameras, self.show_measured, self.force_source):
             box.on_update(lambda _e: self._redraw())
 
         server.initial_camera.position = (-0.30, -0.28, 0.24)
@@ -151,7 +175,7 @@ class SceneView:
         while not self._closed.is_set():
             snap = self.hub.wait(seq, timeout=0.2)
             try:
-                if snap.seq != seq:
+                if snap.seq != seq or not self._drawn:  # news, or a view option changed (a redraw asked for)
                     seq = snap.seq
                     if snap.setup.cameras is not self._calibration:
                         self._sync_cameras(snap.setup.cameras)
@@ -189,6 +213,22 @@ class SceneView:
         self._last_frame_seq = frames.seq
         self._t_frustum = time.monotonic()
 
+    def _update_measured(self, model_position: np.ndarray, measured) -> None:
+        """The cameras' sphere (a wireframe, its label above) beside the model's (the solid sphere,
+        its label below); both labels only while there is a measurement to tell them apart."""
+        show = measured is not None and self.show_measured.value
+        if show:
+            c = np.asarray(measured.position_m, dtype=float)
+            self.measured.position = tuple(float(x) for x in c)
+            self.measured.color = STALE_RGB if measured.stale else MEASURED_RGB
+            self.measured_label.text = measured_label(measured)
+            self.measured_label.position = tuple(float(x) for x in c + (0.0, 0.0, self.radius + LABEL_GAP_M))
+            below = np.asarray(model_position, dtype=float) - (0.0, 0.0, self.radius + LABEL_GAP_M)
+            self.model_label.position = tuple(float(x) for x in below)
+        self.measured.visible = show
+        self.measured_label.visible = show
+        self.model_label.visible = show
+
     @staticmethod
     def _arrow_force(snap: Snapshot, public, source: str):
         """(force, std, stale, reliable) the arrow shows: the latest vision estimate, or the force
@@ -213,8 +253,10 @@ class SceneView:
         stale = public.estimates.force_stale if runs.latest == "force" else public.estimates.joints_stale
         source = self.force_source.value
         fusion = snap.fusion if source != "vision" else None
+        measured = public.platform.measured
         key = (id(m), id(est), stale, self.show_ghost.value, self.show_force.value, self.show_cameras.value, source,
-               None if fusion is None else fusion.seq)
+               None if fusion is None else fusion.seq, id(runs.sphere), measured is not None and measured.stale,
+               self.show_measured.value)
         if key == self._drawn:
             return
         with self.server.atomic():
@@ -242,5 +284,6 @@ class SceneView:
             self.force_label.visible = show_force
             for h in self.frustums:
                 h.visible = self.show_cameras.value
+            self._update_measured(m.platform_position, measured)
         self._drawn = key
         self.server.flush()  # the rods go out now, not at the end of viser's 1/60 s window

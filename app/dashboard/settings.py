@@ -41,6 +41,12 @@ def uncertainty_path(config_path: Path) -> Path:
     return Path(config_path).with_suffix(".uncertainty.json")
 
 
+def model_record_path(config_path: Path) -> Path:
+    """Where a model calibration's record (when, which run, what quality) is kept beside its robot
+    configuration (:func:`app.dashboard.calibration.model_record`)."""
+    return Path(config_path).with_suffix(".calibration.json")
+
+
 @dataclass(frozen=True)
 class Settings:
     """Everything ``create_app`` needs (SI units, seconds)."""
@@ -163,6 +169,11 @@ class Settings:
         """What that model calibration left of the model's parameter errors (JSON,
         :func:`model.estimation.uncertainty_to_dict`): the estimates' model covariance."""
         return uncertainty_path(self.saved_config_path)
+
+    @property
+    def saved_model_record_path(self) -> Path:
+        """When and how well that model calibration was made (JSON)."""
+        return model_record_path(self.saved_config_path)
 
     @classmethod
     def from_env(cls, **overrides: object) -> Settings:

@@ -47,6 +47,8 @@ class Setup:
     calibration_entry: dict | None = None
     """The calibration file's ``calibration`` entry (how the cameras were calibrated; with a
     fixture their poses are registered to the robot's frame: :func:`registered_to_robot`)."""
+    model_record: dict | None = None
+    """The saved model calibration's record (:func:`load_model_record`)."""
     truth: Any = None
     """Simulated setup only: ``() -> (q, force, moment) | None``, what the latest frames
     really show (recordings keep it to score estimates); None on a real robot."""
@@ -107,7 +109,24 @@ def load_robot_config(settings: Settings) -> tuple[RobotConfig, str]:
 def build_setup(settings: Settings) -> Setup:
     config, _ = load_robot_config(settings)
     setup = _simulated(settings, config) if settings.simulated else _real(settings, config)
-    return replace(setup, model_uncertainty=load_model_uncertainty(settings, len(setup.calibration)))
+    return replace(setup, model_uncertainty=load_model_uncertainty(settings, len(setup.calibration)),
+                   model_record=load_model_record(settings))
+
+
+def load_model_record(settings: Settings) -> dict | None:
+    """The record a confirmed model calibration saved beside its configuration (when it was made,
+    by which run, the residuals it reached) when that configuration is the one in use (no
+    ``--config`` flag); else None. An unreadable record is ignored with a warning: it only
+    tells people about the calibration."""
+    path = settings.saved_model_record_path
+    if settings.config_file is not None or not settings.saved_config_path.is_file() or not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        log.warning("ignoring the saved model calibration record %s (%s)", path, exc)
+        return None
+    return record if isinstance(record, dict) else None
 
 
 def load_model_uncertainty(settings: Settings, n_cameras: int) -> Any:

@@ -21,11 +21,12 @@ from app.contracts.state import (
     RobotState,
     ServoModelState,
     SimulationState,
+    SphereMeasuredState,
     StatePublic,
     StopState,
 )
 
-from .parts import GOAL_TOLERANCE, EstimateView
+from .parts import GOAL_TOLERANCE, EstimateView, SphereView
 
 
 def _stale(view: EstimateView | None, q_present: np.ndarray) -> bool:
@@ -55,7 +56,8 @@ def public_state(snap) -> StatePublic:
             read_age_s=round(max(0.0, now_mono - m.read_monotonic), 4),  # each response: Hub.state_json
             safe_band_rad=[vec(b) for b in band], safe_band_deg=[deg(b) for b in band],
         ),
-        platform=PlatformState(position_m=vec(model.platform_position), rotation_vector_rad=vec(model.rotation_vector)),
+        platform=PlatformState(position_m=vec(model.platform_position), rotation_vector_rad=vec(model.rotation_vector),
+                               measured=_measured(runs.sphere, m, setup.version)),
         model=ModelState(
             converged=model.converged, message=model.message,
             max_stress_pa=None if not math.isfinite(safety.max_stress) else safety.max_stress,
@@ -87,6 +89,20 @@ def public_state(snap) -> StatePublic:
         force_sources=None if snap.fusion is None else _sources(snap.fusion.message),
         message=max((m.message_time, m.message), (runs.message_time, runs.message))[1],
     )
+
+
+def _measured(view: SphereView | None, motion, setup_version: int) -> SphereMeasuredState | None:
+    """The cameras' measurement beside the model's position at the present joints, and their difference."""
+    if view is None:
+        return None
+    stale = bool(np.max(np.abs(np.asarray(motion.q_present) - view.q_at_capture)) > GOAL_TOLERANCE) \
+        or view.setup_version != setup_version
+    diff = None if stale or not motion.model.converged else \
+        np.asarray(motion.model.platform_position) - np.asarray(view.position)
+    return SphereMeasuredState(
+        position_m=vec(view.position), captured_at=view.captured_at, run_id=view.run_id,
+        target_m=vec(view.target), q_rad=vec(view.q_at_capture), stale=stale,
+        model_minus_measured_m=vec(diff), model_distance_m=None if diff is None else float(np.linalg.norm(diff)))
 
 
 def _band(band) -> ForceBandState | None:

@@ -343,13 +343,16 @@ class CalibrationReport:
 
         return conv(self)
 
-    def file_entry(self, report_file: str | None = None) -> dict[str, Any]:
+    def file_entry(self, report_file: str | None = None, made_at: float | None = None) -> dict[str, Any]:
         """The calibration file's ``calibration`` entry: board, fixture (so the poses count as
         registered to the robot's frame, :func:`~model.imaging.camera.registered_to_robot`),
-        RMS per camera, warnings, and the full report's file name when it was written."""
+        RMS per camera, warnings, the full report's file name when it was written and
+        ``made_at`` (Unix time [s], given by the caller that saves it) when given."""
         rep = self.to_dict()
         entry = {"board": rep["board"], "fixture": rep["fixture"], "rms_px": [c.rms_px for c in self.cameras],
                  "warnings": list(self.warnings)}
+        if made_at is not None:
+            entry = {"made_at": float(made_at), **entry}
         return entry if report_file is None else {"report": report_file, **entry}
 
 

@@ -455,6 +455,22 @@ def test_a_vision_corrected_move_measures_the_sphere_after_each_move(home):
     assert out["corrections"] == 0 and len(out["steps"]) == 1  # the model alone lands within 2 mm
     assert out["open_loop_error_m"] == pytest.approx(out["error_m"]) and out["error_m"] < 2e-3
     assert np.linalg.norm(np.asarray(out["measured_m"]) - target) == pytest.approx(out["error_m"], abs=1e-9)
+    # the two positions of the sphere, named and never mixed: the cameras' measurement and the model
+    # at the present joints (the state's platform.position_m), with their difference (issue 27)
+    st = home.get("/api/state").json()
+    _validator(home, "StatePublic").validate(st)
+    model, measured = np.asarray(st["platform"]["position_m"]), st["platform"]["measured"]
+    assert measured["run_id"] == run["id"] and not measured["stale"]
+    assert measured["position_m"] == out["measured_m"] and measured["target_m"] == pytest.approx(target, abs=1e-9)
+    diff = np.asarray(measured["model_minus_measured_m"])
+    np.testing.assert_allclose(diff, model - np.asarray(out["measured_m"]), atol=2e-9)
+    assert measured["model_distance_m"] == pytest.approx(np.linalg.norm(diff), abs=1e-9)
+    assert 0.2e-3 < measured["model_distance_m"] < 3e-3  # the twin is not the nominal model: a visible mismatch
+    np.testing.assert_allclose(out["model_m"], model, atol=1e-6)  # the outcome's model is the state's
+    assert out["model_error_m"] == pytest.approx(np.linalg.norm(model - target), abs=1e-6)
+    said = st["message"]
+    assert f"the cameras measure the sphere {out['error_m'] * 1e3:.3f} mm from the target" in said, said
+    assert f"the model at the present joints puts it {out['model_error_m'] * 1e3:.2f} mm away" in said, said
     # a tolerance finer than the servos' ticks reach (0.088 deg: 0.06 to 0.1 mm at the sphere): the
     # loop corrects until no whole tick brings the sphere nearer, and the run says it fell short
     r = home.post("/api/platform/corrected", json={"target_m": target, "tolerance_m": 1e-5, "max_corrections": 3})
@@ -464,6 +480,12 @@ def test_a_vision_corrected_move_measures_the_sphere_after_each_move(home):
     assert run["status"] == "failed" and not out["success"] and 2 <= len(out["steps"]) <= 4
     assert "nearest point the servos'" in out["message"] or out["corrections"] == 3, out["message"]
     assert run["message"] == out["message"] and out["error_m"] < 0.1e-3
+    assert home.get("/api/state").json()["platform"]["measured"]["run_id"] == run["id"]  # the latest measurement
+    # once the robot moves, the measurement is of another pose: stale, and no difference is offered
+    assert home.put("/api/joints", json={"q_deg": [0, 0, 0]}).status_code == 200
+    wait_for(lambda: home.get("/api/state").json()["platform"]["measured"]["stale"], 15, what="the stale mark")
+    measured = home.get("/api/state").json()["platform"]["measured"]
+    assert measured["model_minus_measured_m"] is None and measured["model_distance_m"] is None
     for bad in ({"target_m": [0, 0]}, {"target_m": [0, 0, 0.15], "tolerance_m": 0}, {"target_m": [0, 0, 0.15],
                                                                                        "max_corrections": 10}):
         assert home.post("/api/platform/corrected", json=bad).status_code == 422

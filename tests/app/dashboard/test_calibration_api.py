@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 import cv2
@@ -65,6 +66,10 @@ def test_a_camera_session_calibrates_the_twins_true_cameras_and_saves_on_confirm
     assert s["status"] == "open" and s["needs_reference"] and s["simulated_holder"]
     assert s["board"]["type"] == "charuco" and s["board"]["cols"] == 9 and s["board"]["marker_m"] == pytest.approx(0.015)
     assert s["cameras"] == ["left", "right"] and "reference view" in s["message"]
+    ov = c.get("/api/calibration/overview")  # what the page's card polls: never a 404
+    assert ov.status_code == 200 and ov.json()["camera_session"]["id"] == s["id"] and ov.json()["model_run"] is None
+    assert ov.json()["in_use"]["cameras"]["kind"] == "nominal" and ov.json()["in_use"]["model"]["calibrated"] is False
+    t_open = time.time()
     for k in range(VIEWS):
         r = c.post("/api/calibration/camera/views")
         assert r.status_code == 201, r.text
@@ -120,6 +125,15 @@ def test_a_camera_session_calibrates_the_twins_true_cameras_and_saves_on_confirm
     assert json.loads(source.read_text())["calibration"]["fixture"] == rep["fixture"]
     assert now["registered"] is True and c.get("/api/state").json()["cameras"]["registered"] is True
     assert c.get("/api/calibration/camera").status_code == 404  # the session is closed
+    # what is in use now, when it was made, the quality it reached (the page's card after a reload)
+    ov = c.get("/api/calibration/overview").json()
+    assert ov["camera_session"] is None and ov["model_run"] is None
+    cams = ov["in_use"]["cameras"]
+    assert cams["kind"] == "board" and cams["registered"] and cams["source"] == now["source"]
+    assert t_open <= cams["made_at"] <= time.time() and cams["file_saved_at"] >= cams["made_at"] - 1
+    assert cams["rms_px"] == pytest.approx([cam["rms_px"] for cam in rep["cameras"]])
+    assert cams["cameras"] == ["left", "right"] and cams["board"] and cams["report"] == "calibration.report.json"
+    assert any("cover" in w for w in cams["warnings"])
 
 
 def test_a_discarded_session_changes_nothing(camera_client):
@@ -271,8 +285,21 @@ def test_the_model_calibration_reduces_the_joints_error_and_is_used_once_applied
 
     probe = [20.0, 35.0, 25.0]
     nominal_error, nominal_sd = joints_error(probe)
+    assert c.get("/api/calibration/overview").json()["model_run"]["id"] == run["id"]
+    t_apply = time.time()
     r = c.post("/api/calibration/model/apply")
     assert r.status_code == 200 and r.json()["status"] == "applied", r.text
+    # the calibration in use says when it was made, by which run and the residuals it reached
+    use = c.get("/api/calibration/overview").json()["in_use"]
+    m, cams = use["model"], use["cameras"]
+    assert m["calibrated"] and m["run_id"] == run["id"] and t_apply <= m["made_at"] <= time.time()
+    for key in ("joint_error_rms_deg_before", "joint_error_rms_deg_after", "held_out_error_max_deg_before",
+                "held_out_error_max_deg_after", "fit_rms_px", "stiffness_scale"):
+        assert m[key] == pytest.approx(res[key]), key
+    assert m["joint_offsets_deg"] == pytest.approx(res["joint_offsets_deg"], abs=1e-4)
+    assert m["mass_g"] == 50.0 and m["refined_cameras"] is True and m["uncertainty"] is True
+    assert cams["kind"] == "refined" and not cams["registered"] and cams["run_id"] == run["id"]
+    assert cams["fit_rms_px"] == pytest.approx(res["fit_rms_px"]) and cams["made_at"] == m["made_at"]
     s = c.get("/api/state").json()
     assert s["robot"]["calibrated"] is True
     calibrated_error, calibrated_sd = joints_error(probe)
@@ -285,6 +312,9 @@ def test_the_model_calibration_reduces_the_joints_error_and_is_used_once_applied
     cfg = load_config(Path(source).with_name("robot.toml"))
     saved = uncertainty_from_dict(json.loads(Path(source).with_name("robot.uncertainty.json").read_text()), 2)
     assert "calibration" in saved.source and np.all(saved.sd >= 0)
+    record = json.loads(Path(source).with_name("robot.calibration.json").read_text())  # a restart shows it again
+    assert record["run_id"] == run["id"] and record["joint_error_rms_deg_after"] == pytest.approx(
+        res["joint_error_rms_deg_after"])
     np.testing.assert_allclose(cfg.joint_offsets, res["joint_offsets_rad"], atol=1e-9)
     assert cfg.stiffness_scale == pytest.approx(res["stiffness_scale"])
     assert [camera_from_dict(x).fx for x in c.get("/api/calibration").json()["cameras"]] == pytest.approx(

@@ -124,3 +124,35 @@ def test_a_saved_model_uncertainty_is_used_only_with_its_calibration_and_a_bad_o
     settings.saved_uncertainty_path.write_text("{not json")
     assert load_model_uncertainty(settings, 2) is None
     assert "ignoring the saved model uncertainty" in caplog.text
+
+
+def test_a_saved_model_calibration_record_is_shown_only_with_its_configuration(tmp_path, caplog):
+    """The record a model calibration saves beside its configuration (when, which run, the residuals)
+    is what the calibration card shows after a restart; with another configuration it is not."""
+    import json
+
+    from app.dashboard.calibration_in_use import calibration_in_use
+    from app.dashboard.parts import SetupPart
+    from app.dashboard.setup import load_model_record
+    from model.imaging.camera import default_cameras
+
+    settings = Settings(data_dir=tmp_path, enable_scene=False)
+    record = {"made_at": 1_700_000_000.0, "run_id": "abc123", "mass_g": 50.0, "poses": 3,
+              "joint_error_rms_deg_before": 0.41, "joint_error_rms_deg_after": 0.06, "fit_rms_px": 0.12}
+    settings.saved_model_record_path.write_text(json.dumps(record))
+    assert load_model_record(settings) is None  # a record without its configuration
+    calibrated = DEFAULT_CONFIG.replace(joint_offsets=(0.01, -0.005, 0.008))
+    save_config(calibrated, settings.saved_config_path)
+    assert load_model_record(settings) == record
+    assert load_model_record(settings.replace(config_file=tmp_path / "other.toml")) is None
+    setup = SetupPart(calibrated, str(settings.saved_config_path), True, tuple(default_cameras()),
+                      "nominal cameras of the simulated setup", model_record=record)
+    model = calibration_in_use(setup).model
+    assert model.calibrated and model.made_at == record["made_at"] and model.run_id == "abc123"
+    assert model.joint_error_rms_deg_after == 0.06 and model.held_out_error_max_deg_after is None
+    assert model.joint_offsets_deg == pytest.approx([math.degrees(v) for v in calibrated.joint_offsets], abs=1e-4)
+    nominal = calibration_in_use(SetupPart(DEFAULT_CONFIG, "design.md defaults", False, tuple(default_cameras()),
+                                           "nominal cameras of the simulated setup", model_record=record)).model
+    assert not nominal.calibrated and nominal.made_at is None  # a nominal model has no calibration to tell
+    settings.saved_model_record_path.write_text("{not json")
+    assert load_model_record(settings) is None and "ignoring the saved model calibration record" in caplog.text

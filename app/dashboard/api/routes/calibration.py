@@ -2,11 +2,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 
+from app.contracts.calibration import CalibrationOverview
 from app.contracts.commands import CalibrationPublic, CalibrationUpdate
 from model.imaging.camera import cameras_to_dict
 
+from ...calibration_in_use import calibration_in_use
 from ...motion import Refused
 from ..deps import HubDep, TokenDep
+from ._calibration_common import SessionsDep
 from ._common import errors, refused_to_http
 
 router = APIRouter(prefix="/api/calibration", tags=["calibration"])
@@ -22,6 +25,16 @@ def _public(setup) -> CalibrationPublic:
 def get_calibration(hub: HubDep) -> CalibrationPublic:
     """The camera calibration in use (design.md section 5: K, dist, rvec, tvec per camera)."""
     return _public(hub.setup)
+
+
+@router.get("/overview", response_model=CalibrationOverview)
+def get_overview(hub: HubDep, sessions: SessionsDep) -> CalibrationOverview:
+    """The calibration in use (cameras: how and when they were calibrated, the reprojection RMS,
+    registered or not; the model: nominal or calibrated, when, by which run, the joints error
+    before and after), with the open camera calibration session and the model calibration run,
+    each null when there is none (never a 404: the page polls this while its card is open)."""
+    session, run = sessions.under_way()
+    return CalibrationOverview(in_use=calibration_in_use(hub.setup), camera_session=session, model_run=run)
 
 
 @router.put("", response_model=CalibrationPublic,
