@@ -261,10 +261,13 @@ $("btn-sim").addEventListener("click", () => {
 function describe(run) {
   let txt = `${clock(run.created_at)} ${run.kind}${run.options.set_reference ? " (reference)" : ""}: ${run.status}`;
   const r = run.result;
+  const o = run.position_outcome;  // a positioning: where the cameras saw the sphere, and where the model put it
+  if (o && o.error_m !== null) txt += `, the cameras measure ${(1000 * o.error_m).toFixed(3)} mm from the target` +
+    (o.model_error_m !== null ? `, the model ${(1000 * o.model_error_m).toFixed(2)} mm` : "");
   if (r && r.force_n) txt += ` |F| ${r.force_norm_n.toFixed(3)} N` + (r.tared ? "" : " untared");
   else if (r && r.q_deg) txt += ` q ${r.q_deg.map((v) => v.toFixed(2)).join(", ")}°`;
   if (r && !r.reliable) txt += " (unreliable)";
-  if (run.iterations > 1) txt += `, ${run.iterations} estimates`;
+  if (run.iterations > 1) txt += run.kind === "position" ? `, ${run.iterations} moves` : `, ${run.iterations} estimates`;
   if (run.message && run.status !== "done") txt += ` (${run.message})`;
   return txt;
 }
@@ -292,8 +295,8 @@ function render(s) {
   setText($("pill-model"), s.robot.calibrated ? "calibrated" : "uncalibrated");
   setProp($("pill-model"), "className", "pill " + (s.robot.calibrated ? "ok" : "warn"));
   setText($("model-note"), s.robot.calibrated ? "" :
-    "Model uncalibrated (nominal parameters): absolute joint estimates can be off by about 1.5 deg and untared " +
-    "forces by tenths of a newton; tared forces stay accurate. Calibrate the model in the Calibration card.");
+    "Model uncalibrated: absolute joints may be 1.5 deg off, untared forces tenths of a newton (tared ones stay " +
+    "accurate). Calibrate it in the Calibration card.");
   setProp($("corrected").parentElement, "title", CORRECTED_TITLE + (s.cameras.registered ? "" : UNREGISTERED_NOTE));
   setText($("q-present"), fmt(s.joints.present_rad, DEG, 1) + " °");
   setProp($("q-stale"), "hidden", !s.joints.stale);
@@ -327,7 +330,7 @@ function render(s) {
 function renderSphere(s) {
   setText($("s-pos"), fmt(s.platform.position_m, 1000, 2) + " mm");
   const m = s.platform.measured;
-  setText($("s-meas"), !m ? "not measured yet: a Go with camera-corrected checked measures it" :
+  setText($("s-meas"), !m ? "not measured yet" :
     `${fmt(m.position_m, 1000, 2)} mm at ${clock(m.captured_at)}` + (m.stale ? " (stale: the robot moved since)" : ""));
   $("s-meas").classList.toggle("stale", !!(m && m.stale));
   const d = m && !m.stale && m.model_minus_measured_m;

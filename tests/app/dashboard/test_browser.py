@@ -136,7 +136,7 @@ def test_the_page_and_the_scene_on_a_tablet(context, live, viewport):
         assert _inside(b, w, h), (viewport, sel, b)
         assert not _overlaps(b, view), (viewport, sel)
         if sel.startswith("#btn") or sel.startswith("#n") or sel.startswith("#q"):
-            assert b["height"] >= 40, (sel, b)  # touch targets
+            assert b["height"] >= 44, (sel, b)  # touch targets (every control: test_browser_glance.py)
     assert "GPa" in page.locator("#pill-safe").inner_text()  # the stress, always in view
     assert page.locator("#cams canvas").count() == 2
     wait_for(lambda: page.evaluate("Array.from(document.querySelectorAll('#cams canvas')).every(c => c.dataset.seq)"),
@@ -214,9 +214,9 @@ def test_a_sideways_drag_of_the_thumb_jogs_the_joint(context, live):
     _home(live)
     page = _open(context, live, "portrait", scene=False)
     thumb = page.locator("#q0 .thumb").bounding_box()
-    track = page.locator("#q0").bounding_box()
+    track = page.locator("#q0 .rail").bounding_box()  # the thumb's centre travels on the rail
     x, y = _centre(thumb)
-    _gesture(page, x, y, x + 0.2 * track["width"], y + 3)  # 20 % of the track: 18 deg
+    _gesture(page, x, y, x + 0.2 * track["width"], y + 3)  # 20 % of the rail: 18 deg
     s = wait_for(lambda: (s := _state(live))["joints"]["commanded_deg"][0] > 10.0 and s, 10, what="q1 commanded")
     assert s["joints"]["commanded_deg"][1:] == pytest.approx([0.0, 0.0], abs=1e-6)
     assert 14.0 < s["joints"]["commanded_deg"][0] < 22.0
