@@ -607,6 +607,7 @@ function showReplay(s) {
 function replayControl(body) { return api("PUT", "/api/replay", body).then(showReplay).catch((e) => setText($("replay-pos"), e.message)); }
 function startReplay(file) {
   $("replay-bar").hidden = false;
+  document.body.classList.add("replay");  // the header's second row
   document.querySelector("#bar .grow").hidden = true;  // the bar takes the header's free width
   setProp($("replay-file"), "title", `a replay of ${file}: nothing commands a robot`);
   // a replay commands no robot: its motion controls go

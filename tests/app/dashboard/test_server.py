@@ -164,7 +164,8 @@ def test_the_3d_view_through_one_port_is_a_view_only(tmp_path):
         # every input viser serves (to the proxy or to anything on its loopback port) is a view option
         scene = c.app.state.scene
         inputs = list(scene.server.gui._gui_input_handle_from_uuid.values())
-        assert sorted(h.label for h in inputs) == ["Arrow shows", "Cameras", "Estimated shape", "Force arrow"]
+        assert sorted(h.label for h in inputs) == ["Arrow shows", "Cameras", "Estimated shape", "Force arrow",
+                                                  "Measured sphere"]
         before = c.get("/api/state").json()["joints"]["commanded_rad"]
         for h in inputs:  # runs its callbacks, as a client's update would
             h.value = "fused" if h.label == "Arrow shows" else not h.value
