@@ -24,6 +24,7 @@ from ..imaging.camera import Camera
 from ..mechanics.config import RobotConfig
 from ..errors import InvalidRequest
 from ..mechanics.solver import Equilibrium, validate_joints
+from .geometric import TRACKED_REANCHOR_PX
 from .geom_lm import GeomOptions, estimate_force_geom, estimate_joints_geom, track_tared_force
 from .mi import estimate_force_mi, estimate_joints_mi
 from .observe import Observation, prepare
@@ -283,7 +284,8 @@ class JointTracker:
             base = options if options is not None else GeomOptions()
             # the blur: measured in the first frames, then their median held
             blur = self._blur() if len(self._blurs) >= self.BLUR_FRAMES else None
-            options = replace(base, precise_first=True, blur_sigmas=blur)
+            options = replace(base, precise_first=True, blur_sigmas=blur,
+                              precise_reanchor_px=max(base.precise_reanchor_px, TRACKED_REANCHOR_PX))
         kw = dict(method=self.method, options=options, progress=progress, should_stop=should_stop,
                   tolerance=tol, search=local)
         starts = []

@@ -95,6 +95,9 @@ class GeomOptions:
     precise_first: bool = False
     """Measure with the rods' profiles from the first anchor (a start within a few tenths of
     a pixel, as a tracked frame's), not only once the cheap edges have converged."""
+    precise_reanchor_px: float = geo.PRECISE_REANCHOR_PX
+    """The model's motion [px] after which the rods are measured precisely again at the new
+    solution (a tracker passes :data:`.geometric.TRACKED_REANCHOR_PX`)."""
     calibrated: bool | None = None
     """Whether the model and the cameras were calibrated together (its errors then small):
     a camera's motion of 0.07 deg is a knock; uncalibrated, only beyond 0.35 deg (the design
@@ -294,7 +297,7 @@ def estimate_joints_geom(obs: Observation, config: RobotConfig, *, q0: np.ndarra
     try:
         fit = geo.fit(config, obs, params, initial=initial, huber_px=opts.huber_px, max_nfev=opts.max_nfev,
                       should_stop=should_stop, progress=progress, blur=opts.blur_sigmas,
-                      precise_first=opts.precise_first)
+                      precise_first=opts.precise_first, precise_reanchor_px=opts.precise_reanchor_px)
     except geo.Stopped:
         raise Cancelled("joint estimation stopped on request") from None
     reasons, notes = _reliability(fit, obs, opts, absolute=True)

@@ -351,6 +351,13 @@ class FineResiduals:
 
 PRECISE_REANCHOR_PX = 0.15
 """A precise measurement is made again at the solution until the model moved less than this [px]."""
+TRACKED_REANCHOR_PX = 0.6
+"""The same for a tracked frame (its start the last frame's solution): each precise
+measurement is a fresh draw of the pixels' noise (its profiles sampled where the anchor's
+nodes fall), so anchors a few tenths of a pixel apart give solutions that differ by that
+noise (0.1 to 0.3 px at the worst node, 0.01 to 0.03 deg) and re-measuring below it only
+draws again: a static robot's tracked frames took 1 to 5 anchors, 2.8 on average. Beyond
+0.6 px the window and the anchored lines do move the result."""
 PRECISE_EVERY = 3
 """In a precise measurement, one node in this many has its profile fitted; the others take
 the cheap edges' offsets corrected by the fitted nodes' (the edges' bias is the shading's: it
@@ -654,13 +661,15 @@ def fit(
     progress: Callable[[str, float], None] | None = None,
     blur: tuple | None = None,
     precise_first: bool = False,
+    precise_reanchor_px: float = PRECISE_REANCHOR_PX,
 ) -> FitResult:
     """Robust least squares of the geometric residuals over the free parameters.
 
     ``coarse`` None: run the coarse stage when the start is more than ~6 px off.
     ``reference``: tare residuals to subtract node by node (same layout; force estimation).
     ``blur``: per camera, the blur the precise measurement holds (None: :func:`blur_sigmas`);
-    ``precise_first``: measure precisely from the first anchor (a start already close).
+    ``precise_first``: measure precisely from the first anchor (a start already close);
+    ``precise_reanchor_px``: the model's motion that makes a precise measurement again.
     """
     ev = _Evaluator(config, params, obs, initial, should_stop, sampling)
     lo, hi = params.bounds(config)
@@ -768,7 +777,7 @@ def fit(
         # the precise measurement's lines are re-anchored until the model sits on them to a
         # tenth of a pixel: the result is then the same from any start (its profile fits move
         # by hundredths of a pixel with where they were made)
-        if moved < (PRECISE_REANCHOR_PX if precise else reanchor_px):
+        if moved < (precise_reanchor_px if precise else reanchor_px):
             if precise or not absolute:
                 break
             precise = True

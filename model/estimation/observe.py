@@ -115,10 +115,13 @@ def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: floa
     texture and the noise together), at least 5 noise sigmas. Hand-written from OpenCV's
     filters: OpenCV has no ridge detector of this kind (its ximgproc is not in the wheel).
     """
-    img = small.astype(np.float32, copy=False)
     k = int(2 * round(1.5 * max(rod_px, 1.0)) + 1)
-    opened = cv2.morphologyEx(img, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    top = cv2.subtract(img, opened)
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    if small.dtype == np.uint8:  # an 8-bit image's block means come as 8 bits: its opening 3x faster
+        top = cv2.subtract(small, cv2.morphologyEx(small, cv2.MORPH_OPEN, disk)).astype(np.float32)
+    else:
+        img = small.astype(np.float32, copy=False)
+        top = cv2.subtract(img, cv2.morphologyEx(img, cv2.MORPH_OPEN, disk))
     sig = max(0.45 * rod_px, 0.7)
     blurred = cv2.GaussianBlur(top, (0, 0), sig)
     sub = top[::4, ::4]
@@ -126,7 +129,7 @@ def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: floa
     thr = max(6.0 * spread, 5.0 * noise, 2.0)
     # the curvature and the side test only where the top-hat is bright (a few % of the pixels)
     ys, xs = np.nonzero(blurred > thr)
-    mask = np.zeros(img.shape, np.uint8)
+    mask = np.zeros(top.shape, np.uint8)
     if xs.size == 0:
         return mask
     dxx = cv2.Sobel(blurred, cv2.CV_32F, 2, 0, ksize=3)[ys, xs]
@@ -172,7 +175,8 @@ def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coa
     # coarse pixel centres map to full resolution as COARSE (u + 0.5) - 0.5 exactly, and
     # OpenCV's area resampling at an integer factor is ~3x faster than at a fractional one
     hc, wc = camera.height // COARSE, camera.width // COARSE
-    small = cv2.resize(grey[: hc * COARSE, : wc * COARSE], (wc, hc), interpolation=cv2.INTER_AREA).astype(np.float32)
+    small_raw = cv2.resize(grey[: hc * COARSE, : wc * COARSE], (wc, hc), interpolation=cv2.INTER_AREA)
+    small = small_raw.astype(np.float32)
     sub = small[::2, ::2]
     background, peak = (float(v) for v in np.percentile(sub, [50.0, 99.9]))
     rows = np.asarray(grey[::32, ::2], dtype=np.float32)  # background noise from neighbour differences
@@ -196,7 +200,7 @@ def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coa
     binary = (small > threshold).astype(np.uint8)
     distance = float(np.linalg.norm(camera.center_world))
     px_per_m = camera.fx / max(distance, 1e-3) / COARSE
-    thin = rod_mask(small, ROD_DIAMETER * px_per_m, noise / COARSE, MIN_ROD_PIECE_M * px_per_m)
+    thin = rod_mask(small_raw, ROD_DIAMETER * px_per_m, noise / COARSE, MIN_ROD_PIECE_M * px_per_m)
     if thin.sum() < 10:
         raise InvalidRequest(f"{where}: no rod found in the image")
 
