@@ -145,18 +145,20 @@ def moved_cameras(motion: list[dict] | None, *, calibrated: bool = True) -> list
     were calibrated together (else :data:`UNCALIBRATED_MOVED_ANGLE_RAD`)."""
     if not motion:
         return []
-    top = max(motion, key=lambda m: m["angle_rad"])
     if all("sigmas_with_model" in m for m in motion):
         # the model's own errors weighed in: a motion beyond them and beyond the angle
         hit = [m for m in motion if m["angle_rad"] > MOVED_ANGLE_RAD and m["sigmas_with_model"] > MOVED_MODEL_SIGMAS]
-        return [m for m in hit if m["angle_rad"] >= 0.7 * top["angle_rad"]]
-    limit = MOVED_ANGLE_RAD if calibrated else UNCALIBRATED_MOVED_ANGLE_RAD
-    if top["angle_rad"] <= limit or top["sigmas"] <= MOVED_SIGMAS:
+    else:
+        limit = MOVED_ANGLE_RAD if calibrated else UNCALIBRATED_MOVED_ANGLE_RAD
+        hit = [m for m in motion if m["angle_rad"] > limit and m["sigmas"] > MOVED_SIGMAS]
+    if not hit:
         return []
-    if not calibrated and top["rms_with_motion_px"] >= MOVED_FIT_PX:
+    # the largest of the motions the evidence bears (a larger one within the model's errors,
+    # a webcam's roll of 0.26 deg at 1.1 sd, does not hide a knock of the other camera)
+    top = max(hit, key=lambda m: m["angle_rad"])
+    if not calibrated and "sigmas_with_model" not in top and top["rms_with_motion_px"] >= MOVED_FIT_PX:
         return []  # a model this far off may look moved: the motion must explain the misfit
-    return [m for m in motion if m["angle_rad"] > limit and m["sigmas"] > MOVED_SIGMAS
-            and m["angle_rad"] >= 0.7 * top["angle_rad"]]
+    return [m for m in hit if m["angle_rad"] >= 0.7 * top["angle_rad"]]
 
 
 def apparent_motion_note(motion: list[dict] | None, *, calibrated: bool = True) -> str | None:

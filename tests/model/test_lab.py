@@ -14,7 +14,7 @@ import pytest
 
 from model import DEFAULT_CONFIG
 from model.estimation import GeomOptions, estimate_force, estimate_joints, prepare_images
-from model.estimation.camera_motion import image_shift
+from model.estimation.camera_motion import image_shift, moved_cameras
 from model.imaging.camera import default_cameras, webcam_cameras
 from model.imaging.lab import (LabLight, bumped_camera, draw_lab_scene, knocked_layer, lab_images, lab_layers,
                                lab_mean_images, mix_lights, occluder_for)
@@ -158,3 +158,14 @@ def test_shaded_rods_are_located_without_the_shadings_bias():
         est = estimate_joints(twin_images(twin, q, rng=None), HALF, DEFAULT_CONFIG, q0=q)
         errors.append(np.abs(np.degrees(est.q - q)))
     assert np.mean(errors) < 0.1 and np.max(errors) < 0.2, errors
+
+
+def test_a_knock_is_said_beside_a_larger_motion_within_the_models_errors():
+    """The rule picks the largest motion the evidence bears: a webcam's apparent roll of 0.26 deg
+    at 1 sd of its calibrated pose does not hide the other camera's 0.11 deg at 12 sd."""
+    still = {"camera": "right", "angle_rad": math.radians(0.26), "sigmas": 3.6, "sigmas_with_model": 1.1}
+    knocked = {"camera": "left", "angle_rad": math.radians(0.11), "sigmas": 31.0, "sigmas_with_model": 11.9}
+    assert [m["camera"] for m in moved_cameras([still, knocked])] == ["left"]
+    assert moved_cameras([still, {**knocked, "sigmas_with_model": 3.0}]) == []  # within the errors: nothing
+    both = [{**still, "sigmas_with_model": 9.0}, knocked]  # the larger one borne too: it alone (0.11 < 0.7 x 0.26)
+    assert [m["camera"] for m in moved_cameras(both)] == ["right"]
