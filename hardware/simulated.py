@@ -35,7 +35,9 @@ class SimulatedWorld:
     """What only a simulation has: the twin, the true joints and the external force.
 
     ``force`` [N] / ``moment`` [N m] act on the platform of the simulated robot (a hanging
-    mass, a push); the servo loads and the synthetic images follow them.
+    mass, a push); a spring wall (:meth:`set_wall`, :class:`model.mechanics.contact.SpringWall`)
+    adds a force that depends on where the true platform is. The servo loads and the synthetic
+    images follow :meth:`external_force`, the sum of both at the true joints.
     """
 
     def __init__(self, twin: Any, simulator: ServoSimulator | None, *, seed: int = 0, lab: Any = None,
@@ -55,6 +57,10 @@ class SimulatedWorld:
             simulator.joint_angles if simulator is not None else (lambda: np.zeros(3)))
         self._board: tuple[Any, np.ndarray, np.ndarray] | None = None
         self._still = _StillScene()
+        self._wall = None
+        self._contact_lock = threading.Lock()
+        self._contact: tuple[tuple, Any] | None = None
+        """(key, Contact) of the last wall contact solved (its equilibrium warm-starts the next)."""
 
     def set_load(self, force: Sequence[float] = (0.0, 0.0, 0.0), moment: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         """Change the external load on the simulated platform."""
@@ -67,6 +73,46 @@ class SimulatedWorld:
             self.force, self.moment = f, m
         if self.simulator is not None:
             self.simulator.refresh_load(force=True)
+
+    def set_wall(self, wall: Any = None) -> None:
+        """Put a spring wall (:class:`model.mechanics.contact.SpringWall`) in the simulated
+        world, or take it away (None): from now on the true platform feels its force."""
+        with self._lock:
+            self._wall = wall
+        if self.simulator is not None:
+            self.simulator.refresh_load(force=True)
+
+    @property
+    def wall(self) -> Any:
+        """The spring wall in the world (None: none)."""
+        return self._wall
+
+    def external_force(self, q: np.ndarray | None = None) -> np.ndarray:
+        """The true external force on the platform [N] at the true joints (or ``q``): the load
+        set by :meth:`set_load` plus the spring wall's force where the true platform comes to
+        rest against it (:func:`model.mechanics.contact.wall_contact` on the twin's rods)."""
+        with self._lock:
+            force, moment, wall = self.force.copy(), self.moment.copy(), self._wall
+        if wall is None:
+            return force
+        q = np.clip(self.true_q() if q is None else np.asarray(q, dtype=float),
+                    self.twin.config.joint_min, self.twin.config.joint_max)
+        from model.mechanics.contact import wall_contact
+
+        key = (q.tobytes(), force.tobytes(), moment.tobytes(), id(wall))
+        with self._contact_lock:
+            last = self._contact
+            if last is not None and last[0] == key:
+                return last[1].force.copy()
+            warm = None if last is None else last[1]
+            try:
+                contact = wall_contact(self.twin.config, q, wall, force, moment,
+                                       initial=None if warm is None else warm.equilibrium,
+                                       guess=0.0 if warm is None else float(np.linalg.norm(warm.wall_force)))
+            except Exception:  # noqa: BLE001 - no equilibrium against the wall here: the last good answer
+                return force if warm is None else warm.force.copy()
+            self._contact = (key, contact)
+            return contact.force.copy()
 
     def true_q(self) -> np.ndarray:
         """The simulated robot's true joint angles [rad]."""
@@ -82,9 +128,10 @@ class SimulatedWorld:
         from model.imaging.twin import expose_expected, twin_expected_images, twin_images
 
         with self._lock:
-            force, moment = self.force.copy(), self.moment.copy()
+            moment = self.moment.copy()
             board = self._board
         q = np.clip(self.true_q(), self.twin.config.joint_min, self.twin.config.joint_max)
+        force = self.external_force(q)
         if board is not None:
             return self._render_with_board(q, force, moment, *board)
         state = (q.tobytes(), force.tobytes(), moment.tobytes())
@@ -174,8 +221,7 @@ class SimulatedWorld:
         inner = ModelLoad(self.twin.config)
 
         def load(q: np.ndarray) -> np.ndarray:
-            with self._lock:
-                inner.force = self.force.copy()
+            inner.force = self.external_force(q)
             return inner(q)
 
         return load
