@@ -136,6 +136,11 @@ class Robot:
         with self._lock:
             return self.servos.set_goal(q)
 
+    def set_streaming(self, on: bool) -> None:
+        """The servos follow a stream of setpoints (``on``: their stream profile) or goals."""
+        with self._lock:
+            self.servos.set_streaming(on)
+
     def check_goal(self, q: Any) -> np.ndarray:
         """The goal as :meth:`set_goal` would send it, or :class:`SafetyRefusal`; sends nothing."""
         with self._lock:

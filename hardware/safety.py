@@ -33,6 +33,11 @@ class SafetyLimits:
     """Largest commanded speed between successive goals [rad/s]; also the Profile Velocity."""
     max_acceleration: float = math.radians(1200.0)
     """Profile Acceleration [rad/s^2]."""
+    stream_acceleration: float = math.radians(20000.0)
+    """Profile Acceleration while the servos follow a stream of setpoints [rad/s^2] (a master's
+    hand at the control rate): each goal is reached within a period or two (with the goal
+    profile's 1200 deg/s^2 a 1 Hz sinusoid of 10 mm lags by 2 deg); the stream's own speed
+    bound and the step and speed checks below still hold."""
     current_limit: float = 1.5
     """Current Limit written to the servos [A] (XM430-W210 maximum 3.2 A)."""
     temperature_max: float = 70.0
@@ -46,14 +51,15 @@ class SafetyLimits:
 
     def __post_init__(self) -> None:
         values = {k: getattr(self, k) for k in ("joint_min", "joint_max", "max_step", "max_speed",
-                                               "max_acceleration", "current_limit", "temperature_max",
+                                               "max_acceleration", "stream_acceleration", "current_limit",
+                                               "temperature_max",
                                                "voltage_min", "voltage_max")}
         for name, v in values.items():
             if not math.isfinite(v):
                 raise ConfigError(f"{name}: must be finite, got {v!r}")
         if self.joint_max <= self.joint_min:
             raise ConfigError("joint_max: must be greater than joint_min")
-        for name in ("max_step", "max_speed", "max_acceleration", "current_limit"):
+        for name in ("max_step", "max_speed", "max_acceleration", "stream_acceleration", "current_limit"):
             if values[name] <= 0:
                 raise ConfigError(f"{name}: must be > 0, got {values[name]!r}")
         if self.voltage_max <= self.voltage_min:

@@ -124,6 +124,8 @@ class ServoArray:
         self.last_goal: np.ndarray | None = None
         self._last_goal_time: float | None = None
         self.torque_enabled = False
+        self.streaming = False
+        """The servos' profile is the stream's (:meth:`set_streaming`); :meth:`start` restores the goals'."""
         self.last_check_s = 0.0
         """Seconds the latest goal check took (safe region included)."""
         self.bus.on_alert = self._note_alert
@@ -200,6 +202,7 @@ class ServoArray:
                     if got != value:
                         raise SafetyRefusal(f"servo {i}: {name} reads back {got}, wrote {value}")
             self._failures = 0
+            self.streaming = False
             self._stopped.clear()
             self.stop_reason = ""
             state = self.read_state()
@@ -215,6 +218,17 @@ class ServoArray:
         self.torque_enabled = True
         self.last_goal = state.q.copy()
         self._last_goal_time = None
+
+    def set_streaming(self, on: bool) -> None:
+        """Profile Acceleration for a stream of setpoints (``SafetyLimits.stream_acceleration``)
+        or back to the goals' (``max_acceleration``); a RAM item, written with torque on."""
+        a = self.limits.stream_acceleration if on else self.limits.max_acceleration
+        counts = max(1, math.ceil(a / ACCELERATION_SCALE))
+        with self._lock:
+            self._require_running()
+            for i in self.setup.ids:
+                self._io(lambda i=i: self.bus.write_item(i, "profile_acceleration", counts))
+            self.streaming = bool(on)
 
     def torque(self, on: bool) -> None:
         """Torque on (holding the present position) or off."""
