@@ -59,7 +59,24 @@ class HardwareRobot:
         self.robot.simulator.set_load(np.asarray(force, dtype=float))
 
     def external_load(self) -> np.ndarray | None:
+        """The true force on the simulated sphere [N]: the load set plus a spring wall's push."""
+        return np.array(self.robot.simulator.external_force(), dtype=float) if self.simulated else None
+
+    def hung_load(self) -> np.ndarray | None:
+        """The load set by :meth:`set_external_load` alone [N] (None on a real robot)."""
         return np.array(self.robot.simulator.force, dtype=float) if self.simulated else None
+
+    def set_spring_wall(self, wall) -> None:
+        """A spring wall (:class:`model.mechanics.contact.SpringWall`) in the simulated world, or None."""
+        if not self.simulated:
+            raise ValueError("only a simulated robot has a simulated wall")
+        self.robot.simulator.set_wall(wall)
+
+    def spring_wall(self):
+        return self.robot.simulator.wall if self.simulated else None
+
+    def set_streaming(self, on: bool) -> None:
+        self.robot.set_streaming(on)
 
     def emergency_stop(self, reason: str) -> None:
         try:

@@ -56,6 +56,9 @@ class ForceStream:
         self._seq = 0
         self._last_hub = 0.0
         self._failing = ""
+        self.listeners: list = []
+        """Callables ``f(message, reading)`` run in the control thread with every force message
+        (the teleoperation's force channel); they must be quick and must not raise."""
 
     # ------------------------------------------------------------------ the control thread
     def on_reading(self, reading: ServoReading, _part=None) -> None:
@@ -80,6 +83,8 @@ class ForceStream:
                 self._failing = str(exc)
             return
         self._failing = ""
+        for fn in self.listeners:
+            fn(msg, reading)
         now = time.monotonic()
         with self._lock:
             due = [sub for sub in self._subscribers if now - sub.last >= sub.period]

@@ -62,6 +62,20 @@ class RobotDriver(Protocol):
     def external_load(self) -> np.ndarray | None:
         """The force on a simulated robot's sphere [N]; None on a real robot."""
 
+    def set_spring_wall(self, wall) -> None:
+        """A spring wall (:class:`model.mechanics.contact.SpringWall`) in a simulated robot's
+        world, or None; ``ValueError`` on a real robot."""
+
+    def spring_wall(self):
+        """The simulated world's spring wall (None: none, or a real robot)."""
+
+    def hung_load(self) -> np.ndarray | None:
+        """The load set by :meth:`set_external_load` alone [N] (:meth:`external_load` adds a wall's push)."""
+
+    def set_streaming(self, on: bool) -> None:
+        """The servos follow a stream of setpoints (``on``) or goals (their profiles differ).
+        Raises a ``TriRodError`` when the bus does not answer."""
+
     def close(self) -> None:
         """Release the hardware (torque off)."""
 

@@ -5,6 +5,13 @@ from a queue, checks goals along their path against the model's safety rule, mov
 setpoint towards the goal at bounded speed, sends it, reads the servos, solves the model
 at the present joints (warm start, about 0.3 ms) and publishes a :class:`MotionPart` on the
 hub when something changed; a command is answered after the part that shows its effect.
+
+A *stream* (:meth:`MotionService.open_stream`, a teleoperation master) replaces goals: while
+it is open, each period the control thread asks its :class:`SetpointSource` for this
+period's setpoint (already checked against the safety rule by the source, within the step
+the stream's speed bound allows), sends it as it is (no approach filter: the source is the
+trajectory) and holds where it is when the source has none. Goals and paths are refused
+while a stream is open; a stop, a lost bus or a refusal by the servo layer ends it.
 A second thread (``trirod-band``) computes, while the robot rests, how far each joint can
 go safely with the others where they are (the sliders' bands).
 
@@ -22,7 +29,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -56,6 +63,26 @@ WAYPOINT_REACHED = math.radians(0.3)
 """A path's setpoint moves on to the next waypoint once this close to the present one [rad]."""
 BAND_REFRESH = math.radians(0.5)
 """The safe band is worked out again once the resting joints differ from its joints by this [rad]."""
+
+
+STREAM_MAX_DT_S = 0.02
+"""The longest time a stream's step may cover [s]: after a late period the allowed step stays
+that of two periods (the servo layer bounds the speed between goals as well)."""
+
+
+class SetpointSource(Protocol):
+    """What feeds a stream (:meth:`MotionService.open_stream`); called in the control thread."""
+
+    name: str
+    """Who streams (shown in refusals)."""
+
+    def next_setpoint(self, now: float, q_present: np.ndarray, q_setpoint: np.ndarray,
+                      max_step: float) -> np.ndarray | None:
+        """This period's setpoint [rad] (3,), checked by the source against the safety rule and
+        within ``max_step`` [rad] of ``q_setpoint`` in every joint; None: hold where it is."""
+
+    def stream_ended(self, reason: str) -> None:
+        """The motion service ended the stream (a stop, a lost bus, a refusal): ``reason`` says why."""
 
 
 class Refused(Exception):
@@ -98,8 +125,26 @@ class _Load:
 
 
 @dataclass
+class _Wall:
+    wall: Any
+    future: cf.Future
+
+
+@dataclass
 class _Config:
     config: Any
+    future: cf.Future
+
+
+@dataclass
+class _OpenStream:
+    source: SetpointSource
+    future: cf.Future
+
+
+@dataclass
+class _CloseStream:
+    source: SetpointSource
     future: cf.Future
 
 
@@ -107,11 +152,14 @@ class MotionService:
     """Owns the robot; publishes :class:`MotionPart`; commands return futures at once."""
 
     def __init__(self, hub: Hub, robot: RobotDriver, *, rate_hz: float = 100.0,
-                 max_joint_speed: float = math.radians(60.0), path_step: float = math.radians(1.0)) -> None:
+                 max_joint_speed: float = math.radians(60.0), path_step: float = math.radians(1.0),
+                 stream_joint_speed: float = math.radians(80.0)) -> None:
         self.hub = hub
         self.robot = robot
         self.period = 1.0 / float(rate_hz)
         self.max_joint_speed = float(max_joint_speed)
+        self.stream_joint_speed = float(stream_joint_speed)
+        """A stream's joints move at most this fast [rad/s] (below the servo layer's bound)."""
         self._path_step = float(path_step)
         self._commands: queue.Queue = queue.Queue()
         self._replies: list[tuple[cf.Future, Any]] = []
@@ -142,6 +190,8 @@ class MotionService:
         self._band_request = threading.Event()
         self._path: list[np.ndarray] = []
         """The waypoints still to come of a path being followed."""
+        self._stream: SetpointSource | None = None
+        """The open stream's source (None: goals and paths)."""
         reading = self.robot.read()  # the robot must answer at start: no server without it
         self._reading = reading
         self._q_goal = reading.q.copy()
@@ -236,6 +286,38 @@ class MotionService:
         self._commands.put(_Load(np.asarray(force, dtype=float), fut))
         return fut
 
+    def open_stream(self, source: SetpointSource) -> cf.Future:
+        """Let ``source`` set the setpoint every period from now on (a path being followed is
+        dropped: the robot holds, then follows the source). Refused while the robot is stopped,
+        its bus is lost or another stream is open. The future gives True."""
+        fut: cf.Future = cf.Future()
+        self._commands.put(_OpenStream(source, fut))
+        return fut
+
+    def close_stream(self, source: SetpointSource) -> cf.Future:
+        """End ``source``'s stream (if it is the open one): the robot holds where it is. The
+        future gives True if it was open."""
+        fut: cf.Future = cf.Future()
+        self._commands.put(_CloseStream(source, fut))
+        return fut
+
+    def set_sim_wall(self, wall: Any) -> cf.Future:
+        """A spring wall in the simulated world (:class:`model.mechanics.contact.SpringWall`) or
+        None; the future gives it or raises :class:`Refused`."""
+        fut: cf.Future = cf.Future()
+        if not self.robot.simulated:
+            fut.set_exception(Refused("this robot is not simulated: its walls are the lab's"))
+            return fut
+        self._commands.put(_Wall(wall, fut))
+        return fut
+
+    def sim_environment(self) -> tuple[np.ndarray | None, Any]:
+        """(the load set on the simulated sphere [N], the simulated spring wall); (None, None) on
+        a real robot. The driver's reads are thread-safe."""
+        if not self.robot.simulated:
+            return None, None
+        return self.robot.hung_load(), self.robot.spring_wall()
+
     def set_config(self, config: Any) -> cf.Future:
         """Use a new robot configuration (a confirmed model calibration) from now on: the
         control thread swaps it with its path checker and solves the model at the present
@@ -280,6 +362,10 @@ class MotionService:
             self.robot.set_external_load(cmd.force)
             self._message = f"simulated load set to {np.round(cmd.force, 4).tolist()} N"
             self._reply(cmd.future, cmd.force.copy())
+        elif isinstance(cmd, _Wall):
+            self.robot.set_spring_wall(cmd.wall)
+            self._message = "simulated spring wall " + ("removed" if cmd.wall is None else "set")
+            self._reply(cmd.future, cmd.wall)
         elif isinstance(cmd, _Stop):
             self._latch(cmd.reason, "user")
             self._reply(cmd.future, True)
@@ -291,6 +377,100 @@ class MotionService:
             self._accept_path(cmd)
         elif isinstance(cmd, _Config):
             self._swap_config(cmd)
+        elif isinstance(cmd, _OpenStream):
+            self._open_stream(cmd)
+        elif isinstance(cmd, _CloseStream):
+            was = self._stream is cmd.source
+            if was:
+                self._end_stream("", notify=False)
+                self._message = f"teleoperation by {cmd.source.name} ended: the robot holds"
+            self._reply(cmd.future, was)
+
+    # ------------------------------------------------------------------ streams
+    def _open_stream(self, cmd: _OpenStream) -> None:
+        if self._stream is cmd.source:
+            self._reply(cmd.future, True)
+            return
+        if why := self._why_not_moving():
+            self._reply(cmd.future, Refused(why))
+            return
+        if self._stream is not None:
+            self._reply(cmd.future, Refused(f"{self._stream.name} streams setpoints to the robot"))
+            return
+        try:
+            self.robot.set_streaming(True)
+        except TriRodError as exc:
+            self._reply(cmd.future, Refused(f"the servos cannot follow a stream now: {exc}"))
+            return
+        self._path = []
+        self._q_goal = self._q_set.copy()
+        self._stream = cmd.source
+        self._message = f"teleoperation: {cmd.source.name} moves the robot"
+        log.info("stream opened by %s", cmd.source.name)
+        self._reply(cmd.future, True)
+
+    def _end_stream(self, reason: str, *, notify: bool = True) -> None:
+        """Close the open stream (the robot holds its setpoint); tell its source why when the
+        service ends it on its own."""
+        source, self._stream = self._stream, None
+        if source is None:
+            return
+        self._q_goal = self._q_set.copy()
+        if not self._stopped:
+            try:
+                self.robot.set_streaming(False)
+            except TriRodError as exc:  # the next start (a release) restores the goals' profile
+                log.warning("the servos' goal profile could not be restored: %s", exc)
+        log.info("stream of %s ended%s", source.name, f": {reason}" if reason else "")
+        if notify:
+            try:
+                source.stream_ended(reason)
+            except Exception:  # noqa: BLE001 - a source's bug must not stop the control loop
+                log.exception("stream_ended of %s", source.name)
+
+    def _advance_stream(self) -> None:
+        """One period of a stream: the source's setpoint, checked against the joint box and the
+        step bound, sent as it is; none: hold."""
+        source = self._stream
+        assert source is not None
+        now = time.monotonic()
+        dt = min(max(now - self._t_setpoint, 0.0), STREAM_MAX_DT_S)
+        max_step = self.stream_joint_speed * dt
+        try:
+            q = source.next_setpoint(now, self._reading.q.copy(), self._q_set.copy(), max_step)
+        except Exception as exc:  # noqa: BLE001 - a source's bug ends its stream, not the loop
+            log.exception("next_setpoint of %s", source.name)
+            self._end_stream(f"the stream's source failed: {type(exc).__name__}: {exc}")
+            return
+        if q is None:
+            self._q_goal = self._q_set.copy()
+            return
+        try:
+            q = self._joints_of(q)
+        except Refused as exc:
+            self._end_stream(f"setpoint refused: {exc.reason}")
+            return
+        step = float(np.max(np.abs(q - self._q_set)))
+        if step > max_step * (1 + 1e-6) + 1e-12:
+            self._end_stream(f"setpoint refused: a step of {math.degrees(step):.3f} deg, more than the "
+                             f"{math.degrees(max_step):.3f} deg of this period")
+            return
+        if step == 0.0:
+            return
+        try:
+            self.robot.send_goal(q)
+        except SafetyRefusal as exc:
+            self._message = f"the servo layer refused the stream's setpoint, the robot holds where it is: {exc}"
+            log.warning("%s", self._message)
+            self._q_goal = self._q_set = self._reading.q.copy()
+            self._end_stream(f"the servo layer refused the setpoint: {exc}")
+            return
+        except TriRodError as exc:  # a lost transaction: the source offers a setpoint again next period
+            self._note_fault(f"sending the setpoint failed: {exc}")
+            return
+        self._t_setpoint = time.monotonic()  # after the send: the servo layer's speed check counts from here
+        self._q_set = q
+        self._q_goal = q.copy()
 
     def _swap_config(self, cmd: _Config) -> None:
         config = cmd.config
@@ -313,6 +493,7 @@ class MotionService:
         self._path = []
         self._q_goal = self._q_set = self._reading.q.copy()
         self._message = f"stopped: {reason}"
+        self._end_stream(f"stopped: {reason}")
 
     def _release(self, cmd: _Release) -> None:
         if not self._stopped:
@@ -339,6 +520,13 @@ class MotionService:
             return f"the servo bus does not answer ({self._fault})"
         return ""
 
+    def _why_no_goal(self) -> str:
+        """Why a goal or a path cannot be accepted now ('' when it can)."""
+        if self._stream is not None:
+            return (f"a teleoperation master ({self._stream.name}) holds the robot: it must release control "
+                    "first (or take control on the page)")
+        return self._why_not_moving()
+
     def _start_motion(self, goal: np.ndarray, path: list[np.ndarray]) -> None:
         if np.array_equal(self._q_set, self._q_goal):
             # at rest: start from where the robot is, with one period's step at once
@@ -350,7 +538,7 @@ class MotionService:
         self._message = ""
 
     def _accept_goal(self, cmd: _Joints) -> None:
-        if why := self._why_not_moving():
+        if why := self._why_no_goal():
             self._refuse(cmd, why)
             return
         q_present = self._reading.q.copy()
@@ -362,7 +550,7 @@ class MotionService:
         self._reply(cmd.future, cmd.q.copy())
 
     def _accept_path(self, cmd: _Path) -> None:
-        if why := self._why_not_moving():
+        if why := self._why_no_goal():
             self._refuse(cmd, why)
             return
         q = self._reading.q.copy()
@@ -408,6 +596,9 @@ class MotionService:
         """Move the setpoint towards the goal (first-order, capped at the speed bound) and send it.
         A failed send keeps goal and setpoint: the next period sends it again (an accepted goal
         is not dropped by one lost packet); a refusal by the servo layer stops the motion and says why."""
+        if self._stream is not None and not self._stopped and self._connected:
+            self._advance_stream()
+            return
         if self._path and np.max(np.abs(self._q_goal - self._q_set)) <= WAYPOINT_REACHED:
             self._q_goal = self._path.pop(0)  # a path: on to its next waypoint
         if self._stopped or not self._connected or np.array_equal(self._q_set, self._q_goal):

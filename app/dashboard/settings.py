@@ -91,6 +91,9 @@ class Settings:
     """Render the simulated cameras' previews in a child process of lower priority."""
     max_joint_speed: float = math.radians(60.0)
     """Setpoint speed towards a goal [rad/s]."""
+    stream_joint_speed: float = math.radians(80.0)
+    """A teleoperation master's stream moves the joints at most this fast [rad/s] (the servo
+    layer refuses goals faster than 90 deg/s)."""
     path_check_step: float = math.radians(1.0)
     """Spacing of the safety checks along the straight joint path to a goal [rad]."""
     viser_port: int = 0
@@ -109,7 +112,7 @@ class Settings:
                 f"host {self.host!r} is not a loopback address: a token is required "
                 "(--token or TRIROD_TOKEN) for requests that move the robot or change state"
             )
-        for name in ("control_rate_hz", "camera_rate_hz", "max_joint_speed", "path_check_step"):
+        for name in ("control_rate_hz", "camera_rate_hz", "max_joint_speed", "stream_joint_speed", "path_check_step"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a positive number, got {v!r}")

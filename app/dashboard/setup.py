@@ -134,7 +134,7 @@ def _simulated(settings: Settings, config: RobotConfig) -> Setup:
     robot = make_simulated_robot(config, twin_seed=settings.twin_seed, scene=settings.twin_scene)
     world = robot.simulator
     world.set_load(settings.sim_force)
-    preview = PreviewSource(settings.twin_seed, config, lambda: (world.true_q(), np.array(world.force)),
+    preview = PreviewSource(settings.twin_seed, config, lambda: (world.true_q(), world.external_force()),
                             process=settings.preview_process,
                             light=world.lab_light if settings.twin_scene == "lab" else None)
     calibration, source, entry = load_calibration(settings, default_cameras(), config)
