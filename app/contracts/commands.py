@@ -62,9 +62,29 @@ class SimulationLoad(Strict):
     force_n: Force
 
 
+Coordinate = Annotated[float, Field(ge=-0.5, le=0.5, allow_inf_nan=False)]
+_Normal = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
+
+
+class SimulationWall(Strict):
+    """A spring wall in the simulated world (``model.mechanics.contact.SpringWall``): the sphere's
+    centre beyond the plane by ``d`` feels ``stiffness_n_m * d`` along ``normal``."""
+
+    point_m: Annotated[list[Coordinate], Field(min_length=3, max_length=3,
+                                               description="a point of the wall's surface [m]")]
+    normal: Annotated[list[_Normal], Field(min_length=3, max_length=3,
+                                           description="out of the wall, towards the free side (normalised)")]
+    stiffness_n_m: Annotated[float, Field(gt=0.0, le=20000.0, allow_inf_nan=False)] = Field(
+        ..., description="[N/m] (the sphere's own lateral stiffness is about 280 N/m)")
+
+
 class SimulationPublic(Public):
     simulated: bool
     force_n: Vec3 | None
+    """The true external force on the simulated sphere [N]: the load plus the wall's push."""
+    load_n: Vec3 | None = None
+    """The load set by ``PUT /api/simulation/load`` [N]."""
+    wall: SimulationWall | None = None
 
 
 _Zero = Annotated[float, StrictTypes(), Field(ge=0.0, le=0.0)]
@@ -184,7 +204,6 @@ class ErrorPublic(Public):
     errors: list[FieldError] = Field(default_factory=list)
 
 
-Coordinate = Annotated[float, Field(ge=-0.5, le=0.5, allow_inf_nan=False)]
 
 
 class PlatformCommand(Strict):

@@ -13,6 +13,7 @@ from pydantic import Field
 from .common import Public, Vec3
 from .estimates import Estimate
 from .runs import RunProgress
+from .teleop import ControlState, HolderPublic, MappingPublic, PassivityPublic, TeleopStats
 
 Interval = list[float]
 
@@ -136,6 +137,27 @@ class ForceSourcesState(Public):
     vision_age_s: float | None
 
 
+class TeleopState(Public):
+    """Teleoperation (``WS /api/teleop``): who holds control and what the force channel does."""
+
+    holder: HolderPublic | None
+    """None: nobody holds control (the page's controls move the robot)."""
+    state: ControlState
+    reason: str
+    mapping: MappingPublic | None
+    """The holder's."""
+    workspace_corners_m: list[Vec3] | None
+    """The master's box mapped into the world: 8 corners [m] (None before it first engages)."""
+    target_m: Vec3 | None
+    passivity: PassivityPublic | None
+    stats: TeleopStats | None
+    """The holder's link (at most a second old)."""
+    sessions: int
+    """Sessions connected (the holder and those who watch)."""
+    last_session: TeleopStats | None
+    """The last master session that ended."""
+
+
 class StatePublic(Public):
     """Everything the dashboard shows, at one instant."""
 
@@ -157,5 +179,7 @@ class StatePublic(Public):
     simulation: SimulationState | None
     force_sources: ForceSourcesState | None
     """Vision, currents and their fusion (None until the force stream runs)."""
+    teleop: TeleopState | None = None
+    """Teleoperation (None: the server has none)."""
     message: str
     """The last event worth telling (a refusal, a fault, a finished run); '' if none."""

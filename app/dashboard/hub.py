@@ -15,7 +15,7 @@ from functools import cached_property
 
 from app.contracts.state import StatePublic
 
-from .parts import FramesPart, FusionPart, MotionPart, RunsPart, SetupPart
+from .parts import FramesPart, FusionPart, MotionPart, RunsPart, SetupPart, TeleopPart
 
 
 @dataclass(frozen=True, eq=False)
@@ -32,6 +32,7 @@ class Snapshot:
     fusion: FusionPart | None
     cameras_unavailable: str | None
     camera_count: int
+    teleop: TeleopPart | None = None
 
     @cached_property
     def public(self) -> StatePublic:
@@ -51,7 +52,8 @@ class Hub:
     def __init__(self, setup: SetupPart, *, camera_count: int, cameras_unavailable: str | None) -> None:
         """The motion and runs services publish their first parts before anyone reads."""
         self._cond = threading.Condition()
-        self._parts: dict = {"setup": setup, "motion": None, "frames": None, "runs": None, "fusion": None}
+        self._parts: dict = {"setup": setup, "motion": None, "frames": None, "runs": None, "fusion": None,
+                             "teleop": None}
         self._seq = 0
         self._snapshot: Snapshot | None = None
         self._camera_count = int(camera_count)
@@ -59,9 +61,9 @@ class Hub:
         self._closed = False
 
     # ---------------------------------------------------------------- writers
-    def publish(self, part: SetupPart | MotionPart | FramesPart | RunsPart | FusionPart) -> None:
+    def publish(self, part: SetupPart | MotionPart | FramesPart | RunsPart | FusionPart | TeleopPart) -> None:
         key = {SetupPart: "setup", MotionPart: "motion", FramesPart: "frames", RunsPart: "runs",
-               FusionPart: "fusion"}[type(part)]
+               FusionPart: "fusion", TeleopPart: "teleop"}[type(part)]
         with self._cond:
             self._parts[key] = part
             self._seq += 1
@@ -110,7 +112,7 @@ class Hub:
             if self._snapshot is None:
                 p = self._parts
                 self._snapshot = Snapshot(self._seq, time.time(), p["setup"], p["motion"], p["frames"], p["runs"],
-                                          p["fusion"], self._cameras_unavailable, self._camera_count)
+                                          p["fusion"], self._cameras_unavailable, self._camera_count, p["teleop"])
             return self._snapshot
 
     def wait(self, after_seq: int, timeout: float) -> Snapshot:

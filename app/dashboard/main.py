@@ -30,7 +30,7 @@ from app.version import package_version
 from . import viser_proxy
 from .access import SAFE_METHODS, AccessGuard, AccessRule
 from .api.routes import calibration, cameras, estimations, force, health, joints, platform, simulation, state, stop
-from .api.routes import camera_calibration, model_calibration
+from .api.routes import camera_calibration, model_calibration, teleop
 from .calibration import CalibrationService
 from .calibration_sessions import CalibrationSessions
 from .force import ForceStream
@@ -44,6 +44,7 @@ from .runs import RunService
 from .settings import Settings
 from .setup import Setup, build_setup
 from .store import RunStore
+from .teleop import TeleopService
 
 log = logging.getLogger("trirod.app")
 
@@ -79,10 +80,13 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
                   camera_count=0 if isinstance(built.cameras, Unavailable) else built.cameras.count,
                   cameras_unavailable=None)
         motion = MotionService(hub, built.robot, rate_hz=settings.control_rate_hz,
-                               max_joint_speed=settings.max_joint_speed, path_step=settings.path_check_step)
+                               max_joint_speed=settings.max_joint_speed, path_step=settings.path_check_step,
+                               stream_joint_speed=settings.stream_joint_speed)
         hub.publish(motion.initial_part())
         force_stream = ForceStream(hub, built.config, _servo_calibration(settings))
         motion.on_reading.append(force_stream.on_reading)
+        teleop_service = TeleopService(hub, motion, force_stream)
+        hub.publish(teleop_service.initial_part())
         previews = PreviewService(hub, built.cameras, rate_hz=settings.camera_rate_hz,
                                   preview_width=settings.preview_width)
         hub.set_cameras_unavailable(previews.unavailable)
@@ -98,6 +102,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         app.state.previews = previews
         app.state.runs = runs
         app.state.force = force_stream
+        app.state.teleop = teleop_service
         app.state.calibration = CalibrationService(hub, previews, settings.saved_calibration_path,
                                                    settings.saved_uncertainty_path)
         app.state.calibration_sessions = CalibrationSessions.build(
@@ -125,6 +130,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             await asyncio.to_thread(app.state.calibration_sessions.close)
             await asyncio.to_thread(runs.close)
             await asyncio.to_thread(previews.close)
+            teleop_service.close()
             await asyncio.to_thread(motion.close)
             hub.close()
             store.close()
@@ -156,7 +162,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     _install_error_handlers(app)
     for module in (health, state, joints, platform, estimations, cameras, calibration, stop, simulation, force):
         app.include_router(module.router)
-    for module in (camera_calibration, model_calibration):
+    for module in (camera_calibration, model_calibration, teleop):
         app.include_router(module.router)
     app.include_router(proxy)
 

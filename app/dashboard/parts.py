@@ -173,4 +173,29 @@ class FusionPart:
     """A :class:`model.fusion.messages.ForceMessage`."""
 
 
+@dataclass(frozen=True, eq=False)
+class TeleopPart:
+    """What the teleoperation service knows: who holds control, the mapping, the force channel."""
+
+    seq: int
+    holder: Any = None
+    """An :class:`app.contracts.teleop.HolderPublic` (None: nobody holds control)."""
+    state: str = "idle"
+    reason: str = ""
+    mapping: Any = None
+    """The holder's :class:`app.contracts.teleop.MappingPublic`."""
+    workspace_corners: np.ndarray | None = None
+    """The master's box mapped into the world (8, 3) [m] (None before its first engagement)."""
+    target: np.ndarray | None = None
+    """The sphere's target [m]."""
+    passivity: Any = None
+    """The holder's :class:`model.teleop.PassivityState`."""
+    passivity_threshold: float = 0.0
+    stats: Any = None
+    """The holder's link (:class:`app.contracts.teleop.TeleopStats`), at most a second old."""
+    sessions: int = 0
+    last_session: Any = None
+    """The link figures of the last master session that ended."""
+
+
 FORCE_HISTORY = 400

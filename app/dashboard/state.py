@@ -21,7 +21,9 @@ from app.contracts.state import (
     SimulationState,
     StatePublic,
     StopState,
+    TeleopState,
 )
+from app.contracts.teleop import PassivityPublic
 
 from .parts import GOAL_TOLERANCE, EstimateView
 
@@ -82,6 +84,7 @@ def public_state(snap) -> StatePublic:
         estimators_unavailable=runs.estimators_unavailable,
         simulation=None if m.sim_force is None else SimulationState(force_n=vec(m.sim_force)),
         force_sources=None if snap.fusion is None else _sources(snap.fusion.message),
+        teleop=None if snap.teleop is None else _teleop(snap.teleop),
         message=max((m.message_time, m.message), (runs.message_time, runs.message))[1],
     )
 
@@ -94,3 +97,16 @@ def _sources(msg) -> ForceSourcesState:
     return ForceSourcesState(t=float(msg.t), fused=_band(msg.fused), currents=_band(msg.currents),
                              vision=None if msg.vision is None else _band(msg.vision.band),
                              sources=list(msg.sources), vision_age_s=msg.vision_age_s)
+
+
+def _teleop(part) -> TeleopState:
+    po = part.passivity
+    return TeleopState(
+        holder=part.holder, state=part.state, reason=part.reason, mapping=part.mapping,
+        workspace_corners_m=None if part.workspace_corners is None else [vec(c) for c in part.workspace_corners],
+        target_m=vec(part.target),
+        passivity=None if po is None else PassivityPublic(
+            energy_j=round(po.energy, 9), minimum_j=round(po.minimum, 9), alpha_ns_m=round(po.alpha, 6),
+            dissipated_j=round(po.dissipated, 9), threshold_j=part.passivity_threshold),
+        stats=part.stats, sessions=part.sessions, last_session=part.last_session,
+    )

@@ -1,0 +1,20 @@
+"""Teleoperation (pure): the master-to-robot mapping and the force channel's passivity.
+
+:class:`TeleopMapping` and its functions (:mod:`.mapping`) turn a master's handle positions
+into sphere targets and the sphere's force into the force the handle renders;
+:func:`passivity_step` (:mod:`.passivity`) is Hannaford & Ryu's time-domain passivity
+observer and controller on that force; :func:`fade` ramps the force in and out.
+"""
+
+from .fade import FADE_S as FADE_S
+from .fade import fade as fade
+from .mapping import TeleopMapping as TeleopMapping
+from .mapping import force_to_master as force_to_master
+from .mapping import offset_for as offset_for
+from .mapping import saturate as saturate
+from .mapping import target_of as target_of
+from .mapping import toward as toward
+from .mapping import workspace_corners as workspace_corners
+from .passivity import PassivityOptions as PassivityOptions
+from .passivity import PassivityState as PassivityState
+from .passivity import passivity_step as passivity_step
