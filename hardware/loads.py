@@ -7,6 +7,7 @@ hardware layer loads without it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -56,24 +57,38 @@ class ModelSafeRegion:
     stress below yield / safety factor, and with ``stability`` elastically stable) at the
     goal, on the unloaded nominal model. An analysis module's safe region (a callable with
     the same signature) can replace this one.
+
+    Convergence and stress are checked at every goal; stability, which changes slowly with the
+    joints and costs twice a solve, again once the joints moved more than ``stability_step``
+    [rad] (in any joint) from where it was last assessed stable (0: at every goal). A stream of
+    setpoints at the control rate then pays for it every few goals, not at each.
     """
 
-    def __init__(self, config: Any = None, *, stability: bool = True) -> None:
+    def __init__(self, config: Any = None, *, stability: bool = True, stability_step: float = math.radians(1.0)) -> None:
         from model import DEFAULT_CONFIG, assess_safety, solve
 
         self._solve = solve
         self._assess = assess_safety
         self.stability = bool(stability)
+        self.stability_step = float(stability_step)
         self.config = config if config is not None else DEFAULT_CONFIG
         self.last = None
         """The equilibrium of the latest check (reusable, e.g. by a control loop)."""
+        self._stable_at: np.ndarray | None = None
 
     def __call__(self, q: np.ndarray) -> tuple[bool, str]:
+        q = np.asarray(q, dtype=float)
         try:
-            eq = self._solve(self.config, np.asarray(q, dtype=float), initial=self.last)
+            eq = self._solve(self.config, q, initial=self.last)
         except TriRodError as exc:
             return False, f"the rod model rejects the joints: {exc}"
         if eq.converged:
             self.last = eq
-        verdict = self._assess(eq, check_stability=self.stability)
+        near = (self._stable_at is not None and self.stability_step > 0
+                and float(np.max(np.abs(q - self._stable_at))) <= self.stability_step)
+        verdict = self._assess(eq, check_stability=self.stability and not near)
+        if verdict.safe and verdict.stable:
+            self._stable_at = q.copy()
+        elif not verdict.safe:
+            self._stable_at = None
         return verdict.safe, verdict.reason

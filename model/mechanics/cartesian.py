@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -71,10 +71,14 @@ def plan_line(
     max_step: float = DEFAULT_MAX_STEP,
     max_joint_step: float = DEFAULT_MAX_JOINT_STEP,
     options: IKOptions | None = None,
+    stability_every: int = 1,
 ) -> CartesianPath:
     """Straight line of the platform centre from ``start`` (the present state: an IK result or
     the equilibrium the robot is in) to ``goal`` [m] under ``force`` [N] and ``moment`` [N m],
-    every step inside the safe region. Raises :class:`InvalidRequest` for invalid input."""
+    every step inside the safe region. ``stability_every``: the stability (the costly part of
+    the rule, slow to change) is assessed at every such step and at the last one, convergence
+    and stress at every step; with ``options.check_stability`` False at none (a caller that
+    assessed it a moment ago nearby). Raises :class:`InvalidRequest` for invalid input."""
     t0 = time.perf_counter()
     p1 = _vec3("goal", goal, default_zero=False)
     F = _vec3("force", force)
@@ -88,6 +92,10 @@ def plan_line(
         raise InvalidRequest("start: expected a converged Equilibrium or a successful IKResult")
     if options is not None and not options.check_safety:
         raise InvalidRequest("options: a checked path needs check_safety=True")
+    if isinstance(stability_every, bool) or not isinstance(stability_every, int) or stability_every < 1:
+        raise InvalidRequest(f"stability_every: expected a positive integer, got {stability_every!r}")
+    full = options if options is not None else IKOptions()
+    fast = replace(full, check_stability=False)
     p0 = np.array(eq0.platform_position)
     n = max(1, math.ceil(float(np.linalg.norm(p1 - p0)) / max_step))
     if n > MAX_STEPS:
@@ -100,7 +108,8 @@ def plan_line(
     prev: IKResult | Equilibrium = start
     q_prev = np.asarray(eq0.q)
     for k, pk in enumerate(points):
-        r = solve_ik(config, pk, F, M, initial=prev, options=options)
+        stability = full.check_stability and ((k + 1) % stability_every == 0 or k == n - 1)
+        r = solve_ik(config, pk, F, M, initial=prev, options=full if stability else fast)
         steps.append(r)
         why = None
         if not r.reachable:

@@ -66,6 +66,9 @@ class IKOptions:
     """Table nodes (nearest to the target first) tried before the bounded least squares."""
     check_safety: bool = True
     """Apply the safety rule (stress and stability) to the solution (about 0.7 ms)."""
+    check_stability: bool = True
+    """With ``check_safety``, assess the stability too (most of its cost; False: convergence and
+    stress only, for a step near one whose stability was just assessed)."""
     search_solutions: bool = False
     """Also start from seeds spread over the joint box and report every distinct solution."""
     distinct_q: float = 1e-6
@@ -159,9 +162,10 @@ class IKResult:
 # the safety rule
 
 
-def _safety(eq: Equilibrium) -> tuple[bool, str]:
-    """The model's safety rule (:func:`model.mechanics.safety.assess_safety`) as (safe, reason)."""
-    verdict = assess_safety(eq)
+def _safety(eq: Equilibrium, stability: bool = True) -> tuple[bool, str]:
+    """The model's safety rule (:func:`model.mechanics.safety.assess_safety`) as (safe, reason);
+    ``stability`` False: convergence and stress only."""
+    verdict = assess_safety(eq, check_stability=stability)
     return verdict.safe, verdict.reason or "safe"
 
 
@@ -392,7 +396,7 @@ def solve_ik(
     for eq, nr in found:
         if any(np.max(np.abs(eq.q - s.q)) <= options.distinct_q for s in solutions):
             continue
-        safe, why = _safety(eq) if options.check_safety else (True, "not checked")
+        safe, why = _safety(eq, options.check_stability) if options.check_safety else (True, "not checked")
         err = float(np.linalg.norm(eq.platform_position - p))
         solutions.append(IKSolution(_ro(eq.q), _ro(eq.platform_position), err, eq.max_bending_stress, safe, why))
         if not safe:
