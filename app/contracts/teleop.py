@@ -49,8 +49,8 @@ class MappingSettings(Strict):
     max_speed_m_s: Annotated[float, Field(gt=0.0, le=0.2)] = 0.08
     """The sphere's target moves at most this fast [m/s]."""
     passivity: StrictBool = True
-    """The passivity controller damps the handle when the channel would produce energy (the
-    observer runs either way)."""
+    """The server's guard: the force fades out while the channel produces energy (the observer
+    runs either way; the damper is the master's own, at its rate: docs/teleop.md)."""
 
 
 class HelloMessage(Strict):
@@ -99,6 +99,10 @@ class SampleMessage(Strict):
     """True: the handle moves without moving the robot (re-centring)."""
     rtt_s: Annotated[float, Field(ge=0.0, le=60.0)] | None = None
     """The round trip the master measured last (reported in the session's stats)."""
+    work_j: Annotated[float, Field(ge=-100.0, le=100.0, allow_inf_nan=False)] | None = None
+    """The work the handle's rendered force did on the handle since the previous sample [J]
+    (``sum F . dx`` at the master's rate): the server's passivity observer sums it (without it
+    the server assumes the last force it sent)."""
 
 
 ClientMessage = Annotated[Union[HelloMessage, MappingMessage, TakeMessage, ReleaseMessage, SampleMessage],
@@ -161,15 +165,19 @@ class InformationPublic(Public):
 
 class PassivityPublic(Public):
     energy_j: float
-    """The observer's energy: what the operator put into the channel [J]; >= 0 passive."""
+    """The observer's energy: what the operator put into the channel since taking control [J]
+    (>= 0: passive); from the work the master reports."""
     minimum_j: float
-    """Its lowest value in this session [J]."""
-    alpha_ns_m: float
-    """Damping the controller adds now [N s/m] (0: idle)."""
-    dissipated_j: float
-    """Energy the controller took out in this session [J]."""
+    """Its lowest value so far [J]."""
+    generated_j: float
+    """Energy the channel produced over the last half second [J]."""
+    active: bool
+    """``generated_j`` exceeds the threshold: the channel is active now."""
+    guard: float
+    """The server guard's gain on the force (it fades out while the channel is active)."""
     threshold_j: float
-    """How far below zero the energy may dip before the channel counts as active [J]."""
+    reported: bool
+    """The master reports the work of its force (``work_j``): the energy is exact."""
 
 
 class TeleopForce(Public):
@@ -186,8 +194,9 @@ class TeleopForce(Public):
     state: ControlState
     reason: str
     force_n: Vec3
-    """The force to render at the handle, master frame [N]: scaled, faded, damped by the
-    passivity controller, saturated at the force limit."""
+    """The force to render at the handle, master frame [N]: the sphere's fused force scaled,
+    faded, the guard's gain applied, saturated at the force limit. The master adds its own
+    passivity damper at its rate (docs/teleop.md)."""
     sd_n: Vec3
     """1 sd of each component of the fused force, master frame, scaled [N]."""
     fade: Annotated[float, Field(ge=0.0, le=1.0)]

@@ -189,8 +189,7 @@ class TeleopPart:
     target: np.ndarray | None = None
     """The sphere's target [m]."""
     passivity: Any = None
-    """The holder's :class:`model.teleop.PassivityState`."""
-    passivity_threshold: float = 0.0
+    """The holder's force channel (:class:`app.contracts.teleop.PassivityPublic`)."""
     stats: Any = None
     """The holder's link (:class:`app.contracts.teleop.TeleopStats`), at most a second old."""
     sessions: int = 0

@@ -23,7 +23,6 @@ from app.contracts.state import (
     StopState,
     TeleopState,
 )
-from app.contracts.teleop import PassivityPublic
 
 from .parts import GOAL_TOLERANCE, EstimateView
 
@@ -100,13 +99,9 @@ def _sources(msg) -> ForceSourcesState:
 
 
 def _teleop(part) -> TeleopState:
-    po = part.passivity
     return TeleopState(
         holder=part.holder, state=part.state, reason=part.reason, mapping=part.mapping,
         workspace_corners_m=None if part.workspace_corners is None else [vec(c) for c in part.workspace_corners],
-        target_m=vec(part.target),
-        passivity=None if po is None else PassivityPublic(
-            energy_j=round(po.energy, 9), minimum_j=round(po.minimum, 9), alpha_ns_m=round(po.alpha, 6),
-            dissipated_j=round(po.dissipated, 9), threshold_j=part.passivity_threshold),
-        stats=part.stats, sessions=part.sessions, last_session=part.last_session,
+        target_m=vec(part.target), passivity=part.passivity, stats=part.stats, sessions=part.sessions,
+        last_session=part.last_session,
     )

@@ -83,7 +83,8 @@ class Outbox:
         self.ready = asyncio.Event()
         self._forces = 0
 
-    def put(self, text: str, *, force: bool = False, t_recv: float | None = None, stats: LinkStats | None = None) -> None:
+    def put(self, text: str, *, force: bool = False, t_recv: float | None = None, stats: LinkStats | None = None,
+            force_n: np.ndarray | None = None) -> None:
         if force:
             if self._forces >= OUTBOX_FORCE_MESSAGES:
                 for i, item in enumerate(self.items):
@@ -94,10 +95,10 @@ class Outbox:
                             stats.on_dropped()
                         break
             self._forces += 1
-        self.items.append((text, force, t_recv))
+        self.items.append((text, force, t_recv, force_n))
         self.ready.set()
 
-    def take(self) -> tuple[str, bool, float | None] | None:
+    def take(self) -> tuple[str, bool, float | None, np.ndarray | None] | None:
         if not self.items:
             self.ready.clear()
             return None
@@ -124,6 +125,13 @@ class Session:
     commanding: bool = False
     """The last sample held the deadman without the clutch (for the engagement edge)."""
     last_open_try: float = 0.0
+    work_total: float = 0.0
+    """Work the handle's rendered force has done on the handle since the session began [J]: the
+    master's reports (``work_j``), else the last force sent times the handle's motion."""
+    work_reported: bool = False
+    """The latest sample reported its work."""
+    force_sent: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """The force of the latest force message sent to this session (master frame) [N]."""
 
     def __post_init__(self) -> None:
         if self.stats is None:
@@ -193,7 +201,13 @@ class TeleopService:
         prev = session.latest
         if prev is not None and msg.seq <= prev.seq:
             return  # late or repeated: the newest wins
-        session.latest = Sample(msg.seq, msg.t, np.asarray(msg.position_m, dtype=float), msg.enable, msg.clutch, t_recv)
+        x = np.asarray(msg.position_m, dtype=float)
+        if msg.work_j is not None:
+            session.work_total += msg.work_j
+        elif prev is not None:
+            session.work_total += float(session.force_sent @ (x - prev.x))
+        session.work_reported = msg.work_j is not None
+        session.latest = Sample(msg.seq, msg.t, x, msg.enable, msg.clutch, t_recv)
         commanding = msg.enable and not msg.clutch
         rising = commanding and not session.commanding
         session.commanding = commanding
@@ -348,7 +362,7 @@ class TeleopService:
             watchers = [s for s in self._sessions.values() if s is not holder] if self._count % WATCH_EVERY == 0 else []
         loop = holder.loop
         loop.call_soon_threadsafe(functools.partial(holder.outbox.put, text, force=True, t_recv=t_recv,
-                                                    stats=holder.stats))
+                                                    stats=holder.stats, force_n=np.asarray(out.force_n)))
         for s in watchers:
             loop.call_soon_threadsafe(functools.partial(s.outbox.put, text, force=True, stats=s.stats))
         self._publish()
@@ -376,8 +390,8 @@ class TeleopService:
                     mapping=mapping_public(holder.mapping),
                     workspace_corners=None if offset is None else workspace_corners(holder.mapping.mapping, offset),
                     target=None if controller is None else controller.target,
-                    passivity=None if controller is None else controller.passivity,
-                    passivity_threshold=self.options.threshold, stats=stats, sessions=n,
+                    passivity=None if controller is None else controller.passivity_public(),
+                    stats=stats, sessions=n,
                     last_session=self._last_session)
             self._part = new
             self.hub.publish(new)

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from app.contracts.teleop import Echo, InformationPublic, PassivityPublic, TeleopForce
-from model import Equilibrium, IKResult, RobotConfig, plan_line, solve
+from model import Equilibrium, IKOptions, IKResult, RobotConfig, plan_line, solve
 from model.errors import TriRodError
 from model.teleop import (
     PassivityOptions,
@@ -33,8 +34,9 @@ from model.teleop import (
     TeleopMapping,
     fade,
     force_to_master,
+    generated,
+    observe,
     offset_for,
-    passivity_step,
     saturate,
     target_of,
     toward,
@@ -48,6 +50,14 @@ MIN_TARGET_STEP_M = 1e-6
 """A target that moved less than this is not planned again [m]."""
 MAX_TARGET_DT_S = 0.05
 """The target's speed bound counts at most this much time since the last period [s]."""
+STABILITY_STEP = math.radians(1.0)
+"""The stability part of the safety rule (slow to change, twice a solve's cost) is assessed
+again once the joints moved this far from where it last held (convergence and stress at every
+0.5 mm step); as the servo layer's own check (``hardware.ModelSafeRegion``)."""
+
+
+_WITH_STABILITY = IKOptions()
+_WITHOUT_STABILITY = IKOptions(check_stability=False)
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,19 +116,22 @@ class TeleopController:
         self._offset: np.ndarray | None = None
         self._mapping_used: SessionMapping | None = None
         self._backlog: list[np.ndarray] = []
+        self._stable_q: np.ndarray | None = None
+        """Joints where the stability was last assessed and held."""
         self._t_target = 0.0
         self._used: Sample | None = None
         self._limited = ""
         self._fade = 0.0
+        self._guard = 1.0
         self._po = PassivityState()
-        self._F_applied = np.zeros(3)
+        self._work_seen = 0.0
+        self._recent: deque = deque()
         self._F_info = np.zeros(3)
-        self._x_prev: np.ndarray | None = None
         self._t_prev: float | None = None
         self._seq = 0
         self._state, self._reason = "idle", "waiting for the robot to take the stream"
         self._engagements = 0
-        self._po_engagement = 0
+        self._last = (0.0, False)
 
     # ------------------------------------------------------------------ SetpointSource
     def next_setpoint(self, now: float, q_present: np.ndarray, q_setpoint: np.ndarray,
@@ -180,8 +193,12 @@ class TeleopController:
         nxt = toward(self._target, goal, max_speed * dt)
         limited = "" if np.linalg.norm(nxt - goal) <= 1e-9 else "the target moves at the mapping's max_speed"
         if np.linalg.norm(nxt - self._target) > MIN_TARGET_STEP_M:
+            q_start = np.asarray(self._start.q)
+            stability = self._stable_q is None or float(np.max(np.abs(q_start - self._stable_q))) > STABILITY_STEP
             try:
-                path = plan_line(config, self._start, nxt, max_step=LINE_STEP_M)
+                path = plan_line(config, self._start, nxt, max_step=LINE_STEP_M,
+                                 options=_WITH_STABILITY if stability else _WITHOUT_STABILITY,
+                                 stability_every=max(1, int(STABILITY_STEP // math.radians(0.3))))
             except TriRodError as exc:
                 self._limited = f"the line to the target is refused: {exc}"
                 return
@@ -189,6 +206,8 @@ class TeleopController:
             if k:
                 self._backlog.extend(np.array(q) for q in path.q)
                 self._start, self._target = path.steps[k - 1], np.array(path.points[k - 1])
+                if stability and path.ok:
+                    self._stable_q = np.array(path.q[-1])
             if not path.ok:
                 limited = path.message
         self._limited = limited
@@ -227,23 +246,24 @@ class TeleopController:
             self._on_state(state, reason)
         t = float(reading.timestamp)
         dt = 0.0 if self._t_prev is None else max(0.0, t - self._t_prev)
-        x = None if s is None else s.x
-        dx = np.zeros(3) if x is None or self._x_prev is None else x - self._x_prev
-        if x is not None:
-            self._x_prev = x
         self._t_prev = t
+        # the observer: the work the handle's force did since the last period, as the master reports it
+        work_total = self.session.work_total
+        self._po = observe(self._po, work_total - self._work_seen)
+        self._work_seen = work_total
+        recent = self._recent
+        recent.append((t, self._po.energy))
+        while recent and recent[0][0] < t - self.options.window_s:
+            recent.popleft()
+        produced = generated((e for _, e in recent), self._po.energy)
+        active = sm.passivity and produced > self.options.threshold
+        self._guard = fade(self._guard, dt, on=not active)
         informative, why = force_information(msg.fused)
         F_m, C_m, _ = force_to_master(sm.mapping, msg.fused.force, msg.fused.covariance)
         if informative:
             self._F_info = F_m
         self._fade = fade(self._fade, dt, on=informative and state == "engaged")
-        if self._engagements != self._po_engagement:  # a new engagement: the observer starts again
-            self._po_engagement = self._engagements
-            self._po = PassivityState(minimum=self._po.minimum)
-        F, self._po = passivity_step(self._po, self.options, force_applied=self._F_applied, displacement=dx, dt=dt,
-                                     force=self._fade * self._F_info, enabled=sm.passivity)
-        F, _ = saturate(F, sm.mapping.force_limit)
-        self._F_applied = F
+        F, _ = saturate(self._fade * self._guard * self._F_info, sm.mapping.force_limit)
         self.session.stats.note_passivity(self._po.minimum)
         echo = self._used if state == "engaged" and self._used is not None else s
         self._seq += 1
@@ -252,12 +272,11 @@ class TeleopController:
             echo=None if echo is None else Echo(seq=echo.seq, t=echo.t),
             state=state, reason=reason, force_n=_vec(F), sd_n=_vec(np.sqrt(np.clip(np.diag(C_m), 0.0, None))),
             fade=round(self._fade, 6), information=InformationPublic(force=informative, reason=why),
-            passivity=PassivityPublic(energy_j=round(self._po.energy, 9), minimum_j=round(self._po.minimum, 9),
-                                      alpha_ns_m=round(self._po.alpha, 6), dissipated_j=round(self._po.dissipated, 9),
-                                      threshold_j=self.options.threshold),
+            passivity=self._passivity_public(produced, active),
             target_m=None if self._target is None else _vec(self._target), q_rad=_vec(reading.q),
             limited=self._limited if state == "engaged" else "",
         )
+        self._last = (produced, active)
         return out, None if echo is None else echo.t_recv
 
     def _state_now(self, s: Sample | None, now: float) -> tuple[str, str]:
@@ -281,9 +300,14 @@ class TeleopController:
     def state(self) -> tuple[str, str]:
         return self._state, self._reason
 
-    @property
-    def passivity(self) -> PassivityState:
-        return self._po
+    def passivity_public(self) -> PassivityPublic:
+        """The observer and the guard now (the page's copy)."""
+        return self._passivity_public(*self._last)
+
+    def _passivity_public(self, produced: float, active: bool) -> PassivityPublic:
+        return PassivityPublic(energy_j=round(self._po.energy, 9), minimum_j=round(self._po.minimum, 9),
+                               generated_j=round(produced, 9), active=bool(active), guard=round(self._guard, 6),
+                               threshold_j=self.options.threshold, reported=bool(self.session.work_reported))
 
     @property
     def offset(self) -> np.ndarray | None:

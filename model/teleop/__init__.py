@@ -3,7 +3,9 @@
 :class:`TeleopMapping` and its functions (:mod:`.mapping`) turn a master's handle positions
 into sphere targets and the sphere's force into the force the handle renders;
 :func:`passivity_step` (:mod:`.passivity`) is Hannaford & Ryu's time-domain passivity
-observer and controller on that force; :func:`fade` ramps the force in and out.
+observer and controller on that force, run by a master at its own rate; :func:`observe` and
+:func:`generated` are the server's observer of the same energy; :func:`fade` ramps the force
+in and out.
 """
 
 from .fade import FADE_S as FADE_S
@@ -16,5 +18,7 @@ from .mapping import target_of as target_of
 from .mapping import toward as toward
 from .mapping import workspace_corners as workspace_corners
 from .passivity import PassivityOptions as PassivityOptions
+from .passivity import generated as generated
+from .passivity import observe as observe
 from .passivity import PassivityState as PassivityState
 from .passivity import passivity_step as passivity_step

@@ -1,32 +1,29 @@
-"""Time-domain passivity on the force channel (pure): Hannaford & Ryu's observer and controller.
+"""Time-domain passivity of the force channel (pure): Hannaford & Ryu's observer and controller.
 
 B. Hannaford and J.-H. Ryu, "Time-domain passivity control of haptic interfaces", IEEE Trans.
 Robotics and Automation 18(1), 2002: a *passivity observer* (PO) sums the energy that flows
 into a network at a port, ``E(n) = sum_k f(k) v(k) dT``; the network is passive while it never
 goes negative. When it would, a *passivity controller* (PC), a variable damper ``alpha(n) =
 -E(n) / (dT v(n)^2)``, dissipates exactly the energy the network produced. For a port of
-impedance causality (velocity in, force out: a haptic master rendering a force while its
-handle moves) the damper is in series: ``f_out = f - alpha v``.
+impedance causality (velocity in, force out: a haptic handle rendering a force while it moves)
+the damper is in series with the force: ``f_out = f - alpha v``.
 
-Here the port is the master's handle and the network is everything behind it (the server, the
-robot, its environment, the delays between them). Per control period ``n``:
+The port is the master's handle; the network behind it is everything from the master's link to
+the robot's environment, delays included. The controller must act where the handle's velocity
+is known without delay: in the master's own loop (1 kHz), :func:`passivity_step` each step. A
+damper driven by a velocity that arrives a round trip late is itself active (it destabilises the
+contact it should calm), so the server does not damp: it observes the same energy from the work
+the master reports (:func:`observe`), and when the channel keeps producing energy (the master
+does not damp, or not enough) it fades the force out (:func:`generated`).
 
-- observe: ``E(n) = E(n-1) - F_applied(n-1) . dx(n)``, the work the operator did on the handle
-  while the force sent in the previous period was applied (``dx`` the handle's motion since
-  then, master frame);
-- control: the force to render now, ``F(n)``, would give ``W = -F(n) . v(n) dT`` over the next
-  period if the handle kept its velocity; when ``E(n) + W < 0`` the damper
-  ``alpha = -(E(n) + W) / (dT |v|^2)`` (at most ``alpha_max``) is added: ``F_out = F(n) - alpha v``.
-
-The force is computed a period before it is applied (the prediction is the price of a 100 Hz
-channel; the observer sees what really happened and the next period corrects it). The stored
-energy is capped at ``reserve_max``: a long passive stretch would otherwise bank enough energy
-to mask an active episode much later.
+Energy sign: ``E`` is what the operator has put into the channel [J]; the work the handle's
+rendered force ``F`` does on the handle over a motion ``dx`` is ``F . dx``, so ``E -= F . dx``.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,18 +35,19 @@ from ..errors import InvalidRequest
 class PassivityOptions:
     """Settings of the observer and controller (SI units)."""
 
-    threshold: float = 2e-4
-    """The observed energy may dip this far below zero before the channel counts as active [J]
-    (a period's misprediction: 1 N over 0.2 mm)."""
-    alpha_max: float = 40.0
-    """Largest damping the controller adds [N s/m]."""
-    min_speed: float = 1e-3
+    threshold: float = 1e-3
+    """Energy the channel may produce before it counts as active [J]: a master's damper falls
+    behind by a fraction of this when the handle hits a contact (1 N over 1 mm is 1 mJ)."""
+    alpha_max: float = 100.0
+    """Largest damping the controller adds [N s/m] (at 1 kHz a 0.15 kg handle stays well
+    inside the explicit damper's stability bound, 2 m / dT = 300 N s/m)."""
+    min_speed: float = 1e-4
     """Below this handle speed no damping is added [m/s] (the damper needs motion to act on)."""
-    reserve_max: float = 0.02
-    """The observed energy is capped at this [J]."""
+    window_s: float = 0.5
+    """The server counts the energy produced over this much of the recent past [s]."""
 
     def __post_init__(self) -> None:
-        for name in ("threshold", "alpha_max", "min_speed", "reserve_max"):
+        for name in ("threshold", "alpha_max", "min_speed", "window_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InvalidRequest(f"{name}: expected a finite number >= 0, got {v!r}")
@@ -64,7 +62,7 @@ class PassivityState:
     alpha: float = 0.0
     """Damping in the latest output [N s/m] (0: the controller is idle)."""
     dissipated: float = 0.0
-    """Energy the controller has taken out so far (as predicted) [J]."""
+    """Energy the controller has taken out so far [J]."""
     minimum: float = 0.0
     """Lowest observed energy so far [J]."""
 
@@ -74,26 +72,36 @@ class PassivityState:
         return self.alpha > 0.0
 
 
+def observe(state: PassivityState, work: float) -> PassivityState:
+    """The observer alone: ``work`` [J] done by the rendered force on the handle since the last
+    call (``F . dx``, summed at the master's rate) leaves the operator's energy."""
+    energy = state.energy - float(work)
+    return PassivityState(energy, state.alpha, state.dissipated, min(state.minimum, energy))
+
+
 def passivity_step(state: PassivityState, options: PassivityOptions, *, force_applied: np.ndarray,
                    displacement: np.ndarray, dt: float, force: np.ndarray,
                    enabled: bool = True) -> tuple[np.ndarray, PassivityState]:
-    """One control period: observe the last period's energy (``force_applied`` [N] while the
-    handle moved by ``displacement`` [m] in ``dt`` [s]), then the force to render now from the
-    desired ``force`` [N] (master frame), damped when the energy would go negative (unless
-    ``enabled`` is False: the observer alone, for a comparison)."""
-    f_prev = np.asarray(force_applied, dtype=float)
-    dx = np.asarray(displacement, dtype=float)
+    """One step of a master's loop: observe the last step (``force_applied`` [N] while the
+    handle moved by ``displacement`` [m] in ``dt`` [s]), then the force to render for this step
+    from the desired ``force`` [N], with the series damper added when the energy would go
+    negative at the handle's present velocity (``enabled`` False: the observer alone)."""
+    observed = observe(state, float(np.asarray(force_applied, dtype=float) @ np.asarray(displacement, dtype=float)))
     f = np.asarray(force, dtype=float)
-    energy = min(state.energy - float(f_prev @ dx), options.reserve_max)
-    minimum = min(state.minimum, energy)
-    alpha, dissipated = 0.0, state.dissipated
+    alpha, dissipated = 0.0, observed.dissipated
     out = f.copy()
     if enabled and dt > 0.0:
-        v = dx / dt
+        v = np.asarray(displacement, dtype=float) / dt
         speed2 = float(v @ v)
-        predicted = energy - float(f @ v) * dt
+        predicted = observed.energy - float(f @ v) * dt  # after this step if the handle keeps its velocity
         if predicted < 0.0 and speed2 > options.min_speed ** 2:
             alpha = min(options.alpha_max, -predicted / (dt * speed2))
             out = f - alpha * v
             dissipated += alpha * speed2 * dt
-    return out, PassivityState(energy, alpha, dissipated, minimum)
+    return out, PassivityState(observed.energy, alpha, dissipated, observed.minimum)
+
+
+def generated(recent: Iterable[float], energy: float) -> float:
+    """Energy the channel produced lately [J]: how far ``energy`` is below the highest of the
+    ``recent`` energies (0 when it is the highest)."""
+    return max(0.0, max(recent, default=energy) - float(energy))

@@ -35,6 +35,9 @@ class FakeRobot:
         self.reset_fails = False
         self.load = np.zeros(3)
         self.sent: list[np.ndarray] = []
+        self.streaming = False
+        """The servos' stream profile is on (set_streaming)."""
+        self.stream_fails = False
 
     def _advance(self) -> None:
         now = time.monotonic()
@@ -80,6 +83,20 @@ class FakeRobot:
 
     def external_load(self):
         return self.load.copy() if self.simulated else None
+
+    def hung_load(self):
+        return self.external_load()
+
+    def set_spring_wall(self, wall) -> None:
+        self.wall = wall
+
+    def spring_wall(self):
+        return getattr(self, "wall", None)
+
+    def set_streaming(self, on: bool) -> None:
+        if self.stream_fails:
+            raise CommTimeout("no answer while writing the profile (fake)")
+        self.streaming = bool(on)
 
     def close(self) -> None:
         pass

@@ -177,3 +177,80 @@ def test_the_simulated_load_and_a_real_robot_that_has_none():
     motion = MotionService(hub, FakeRobot(simulated=False))
     with pytest.raises(Refused, match="not simulated"):
         motion.set_sim_load([0, 0, -0.1]).result(1)
+
+
+# --- the streaming-setpoint input ----------------------------------------------------------------
+class _Source:
+    """A stream that walks towards ``goal`` at the step it is allowed (or asks for more)."""
+
+    name = "test master"
+
+    def __init__(self, goal, *, greedy: bool = False) -> None:
+        self.goal = np.asarray(goal, dtype=float)
+        self.greedy = greedy
+        self.hold = False
+        self.steps: list[float] = []
+        self.ended: list[str] = []
+
+    def next_setpoint(self, now, q_present, q_setpoint, max_step):
+        self.steps.append(max_step)
+        if self.hold:
+            return None
+        if self.greedy:
+            return self.goal
+        return q_setpoint + np.clip(self.goal - q_setpoint, -max_step, max_step)
+
+    def stream_ended(self, reason: str) -> None:
+        self.ended.append(reason)
+
+
+def test_a_stream_moves_the_robot_within_its_step_bound_and_refuses_goals_meanwhile(service):
+    hub, robot, motion = service
+    goal = np.radians([10.0, 4.0, 7.0])
+    source = _Source(goal)
+    assert motion.open_stream(source).result(2) is True
+    assert robot.streaming  # the servos follow a stream now (their profile)
+    with pytest.raises(Refused, match="teleoperation master .test master. holds the robot"):
+        motion.move_joints(np.radians([1.0, 1.0, 1.0])).result(2)
+    wait_for(lambda: np.allclose(hub.motion.q_setpoint, goal), 5, what="the stream's goal")
+    steps = np.abs(np.diff(np.array(robot.sent), axis=0)).max(axis=1)
+    bound = motion.stream_joint_speed * 0.02  # the longest period a step may cover (STREAM_MAX_DT_S)
+    assert steps.max() <= bound * (1 + 1e-6)
+    source.hold = True  # no setpoint: the robot holds
+    n = len(robot.sent)
+    wait_for(lambda: len(source.steps) > 20, 5)
+    assert len(robot.sent) == n
+    assert motion.close_stream(source).result(2) is True and not robot.streaming
+    assert source.ended == []  # closed by its owner: not told
+    assert np.allclose(motion.move_joints(np.zeros(3)).result(2), 0.0)  # goals again
+
+
+def test_a_stop_ends_the_stream_and_says_why(service):
+    hub, robot, motion = service
+    source = _Source(np.radians([20.0, 0.0, 0.0]))
+    motion.open_stream(source).result(2)
+    wait_for(lambda: len(robot.sent) > 3, 5)
+    motion.stop("test stop").result(2)
+    wait_for(lambda: source.ended, 5, what="the stream's end")
+    assert source.ended == ["stopped: test stop"]
+    with pytest.raises(Refused, match="stopped"):
+        motion.open_stream(_Source(np.zeros(3))).result(2)
+
+
+def test_a_setpoint_beyond_the_step_bound_ends_the_stream_and_sends_nothing(service):
+    hub, robot, motion = service
+    source = _Source(np.radians([30.0, 0.0, 0.0]), greedy=True)
+    motion.open_stream(source).result(2)
+    wait_for(lambda: source.ended, 5, what="the stream's end")
+    assert "more than the" in source.ended[0] and "deg of this period" in source.ended[0]
+    assert robot.sent == []
+    assert np.allclose(motion.move_joints(np.radians([1.0, 0.0, 0.0])).result(2), np.radians([1.0, 0.0, 0.0]))
+
+
+def test_only_one_stream_at_a_time(service):
+    _, _, motion = service
+    first = _Source(np.zeros(3))
+    motion.open_stream(first).result(2)
+    with pytest.raises(Refused, match="test master streams setpoints"):
+        motion.open_stream(_Source(np.zeros(3))).result(2)
+    assert motion.open_stream(first).result(2) is True  # the same source again: nothing changes

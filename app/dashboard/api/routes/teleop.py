@@ -72,10 +72,12 @@ async def _send(ws: WebSocket, service: TeleopService, session: Session) -> None
             except asyncio.TimeoutError:
                 pass
             while (item := session.outbox.take()) is not None:
-                text, is_force, t_recv = item
+                text, is_force, t_recv, force_n = item
                 await ws.send_text(text)
                 if is_force:
                     session.stats.on_sent(time.monotonic(), t_recv)
+                    if force_n is not None:
+                        session.force_sent = force_n
             if time.monotonic() >= next_stats:
                 next_stats = time.monotonic() + STATS_PERIOD_S
                 await ws.send_text(service.stats_text(session))
