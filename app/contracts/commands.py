@@ -73,9 +73,18 @@ class SimulationWall(Strict):
     point_m: Annotated[list[Coordinate], Field(min_length=3, max_length=3,
                                                description="a point of the wall's surface [m]")]
     normal: Annotated[list[_Normal], Field(min_length=3, max_length=3,
-                                           description="out of the wall, towards the free side (normalised)")]
+                                           description="out of the wall, towards the free side (any length but "
+                                                       "zero; normalised)",
+                                           json_schema_extra={"not": {"items": {"const": 0}}})]
     stiffness_n_m: Annotated[float, Field(gt=0.0, le=20000.0, allow_inf_nan=False)] = Field(
         ..., description="[N/m] (the sphere's own lateral stiffness is about 280 N/m)")
+
+    @field_validator("normal")
+    @classmethod
+    def _not_zero(cls, v: list[float]) -> list[float]:
+        if not any(v):
+            raise ValueError("the normal must not be the zero vector")
+        return v
 
 
 class SimulationPublic(Public):

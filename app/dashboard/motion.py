@@ -65,9 +65,10 @@ BAND_REFRESH = math.radians(0.5)
 """The safe band is worked out again once the resting joints differ from its joints by this [rad]."""
 
 
-STREAM_MAX_DT_S = 0.02
-"""The longest time a stream's step may cover [s]: after a late period the allowed step stays
-that of two periods (the servo layer bounds the speed between goals as well)."""
+STREAM_MAX_DT_S = 0.05
+"""The longest time a stream's step may cover [s]: after a late period (a loaded machine) the
+stream catches up by at most this much motion at its speed bound (the servo layer bounds the
+speed between goals as well)."""
 
 
 class SetpointSource(Protocol):

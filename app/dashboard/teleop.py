@@ -180,14 +180,15 @@ class TeleopService:
         with self._lock:
             self._sessions.pop(session.id, None)
             was_holder = self._holder is session
-        if was_holder:
-            await self._let_go(session, f"{session.name} ({session.address}) disconnected: the robot holds")
         stats = session.stats.message()
         if session.role == "master" and stats.samples_received:
             log.info("teleop session %s (%s, %s) ended: %s", session.id, session.name, session.address,
                      stats.model_dump_json())
             self._last_session = stats
-        self._publish(sessions_changed=True)
+        if was_holder:
+            await self._let_go(session, f"{session.name} ({session.address}) disconnected: the robot holds")
+        else:
+            self._publish(sessions_changed=True)
 
     def on_sample(self, session: Session, msg, t_recv: float) -> None:
         """A sample (the event loop, up to 1 kHz): kept as the latest if it is the holder's."""
@@ -275,15 +276,18 @@ class TeleopService:
         await self._let_go(session, f"{session.name} released control: the robot holds")
 
     async def _let_go(self, session: Session, why: str) -> None:
+        """Nobody holds control any more; the stream's close is asked for before the first
+        ``await`` (a handler cancelled while it waits has let go all the same)."""
         with self._lock:
             if self._holder is not session:
                 return
             controller, self._holder, self._controller = self._controller, None, None
-        if controller is not None:
-            await self._close(controller)
+        closing = None if controller is None else self.motion.close_stream(controller)
         log.info("teleop: %s", why)
         self._broadcast(why)
         self._publish(force=True)
+        if closing is not None:
+            await self._wait_closed(closing, controller)
 
     async def _open(self, controller: TeleopController) -> None:
         controller.refusal = ""
@@ -297,8 +301,11 @@ class TeleopService:
             self._send_status(controller.session, controller.refusal)
 
     async def _close(self, controller: TeleopController) -> None:
+        await self._wait_closed(self.motion.close_stream(controller), controller)
+
+    async def _wait_closed(self, closing, controller: TeleopController) -> None:
         try:
-            await asyncio.wait_for(asyncio.wrap_future(self.motion.close_stream(controller)), SERVICE_TIMEOUT_S)
+            await asyncio.wait_for(asyncio.wrap_future(closing), SERVICE_TIMEOUT_S)
         except asyncio.TimeoutError:
             log.error("teleop: the control loop did not close %s's stream in time", controller.name)
 

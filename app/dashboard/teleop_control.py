@@ -294,6 +294,8 @@ class TeleopController:
             return "disabled", "the deadman is released: the robot holds"
         if s.clutch:
             return "clutched", "clutched: the handle moves freely, the target re-centres on release"
+        if not self._engaged:  # the sample came after this period's setpoint: anchored at the next
+            return "idle", "engaging"
         return "engaged", ""
 
     @property

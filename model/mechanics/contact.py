@@ -52,9 +52,11 @@ class SpringWall:
         """A checked wall (``normal`` is normalised); :class:`InvalidRequest` naming the field."""
         p = _vec3("point", point, default_zero=False)
         n = _vec3("normal", normal, default_zero=False)
-        norm = float(np.linalg.norm(n))
-        if norm < 1e-9:
+        big = float(np.max(np.abs(n)))
+        if big == 0.0:
             raise InvalidRequest("normal: must not be the zero vector")
+        n = n / big  # any non-zero direction, however small its numbers
+        norm = float(np.linalg.norm(n))
         if not (isinstance(stiffness, (int, float)) and math.isfinite(stiffness)
                 and 0.0 < stiffness <= MAX_WALL_STIFFNESS):
             raise InvalidRequest(f"stiffness: expected a number in (0, {MAX_WALL_STIFFNESS:g}] N/m, got {stiffness!r}")

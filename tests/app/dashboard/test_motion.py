@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from app.dashboard.motion import MotionService, Refused
+from app.dashboard.motion import STREAM_MAX_DT_S, MotionService, Refused
 from app.dashboard.parts import GOAL_TOLERANCE
 from model import DEFAULT_CONFIG
 
@@ -214,7 +214,7 @@ def test_a_stream_moves_the_robot_within_its_step_bound_and_refuses_goals_meanwh
         motion.move_joints(np.radians([1.0, 1.0, 1.0])).result(2)
     wait_for(lambda: np.allclose(hub.motion.q_setpoint, goal), 5, what="the stream's goal")
     steps = np.abs(np.diff(np.array(robot.sent), axis=0)).max(axis=1)
-    bound = motion.stream_joint_speed * 0.02  # the longest period a step may cover (STREAM_MAX_DT_S)
+    bound = motion.stream_joint_speed * STREAM_MAX_DT_S  # the longest period a step may cover
     assert steps.max() <= bound * (1 + 1e-6)
     source.hold = True  # no setpoint: the robot holds
     n = len(robot.sent)

@@ -1,0 +1,178 @@
+"""Teleoperation's pure core: the mapping and its clutch, the force back, the fade, and the
+passivity observer and controller on a delayed contact (deterministic simulations)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from model.errors import InvalidRequest
+from model.teleop import (
+    FADE_S,
+    PassivityOptions,
+    PassivityState,
+    TeleopMapping,
+    fade,
+    force_to_master,
+    generated,
+    observe,
+    offset_for,
+    passivity_step,
+    target_of,
+    toward,
+    workspace_corners,
+)
+
+ROT = (0.0, 0.0, math.pi / 2)  # the master's x is the world's y
+
+
+def test_a_target_is_the_offset_plus_the_scaled_and_turned_handle():
+    m = TeleopMapping.make(scale=0.5, rotation_vector=ROT)
+    offset = np.array([0.01, -0.02, 0.13])
+    p = target_of(m, offset, np.array([0.01, 0.0, 0.002]))
+    assert np.allclose(p, offset + [0.0, 0.005, 0.001])
+
+
+def test_engaging_and_clutching_never_move_the_target():
+    m = TeleopMapping.make(scale=0.3, rotation_vector=(0.1, -0.2, 0.3))
+    p_robot = np.array([0.004, 0.002, 0.12])
+    x1 = np.array([0.02, -0.01, 0.03])
+    offset = offset_for(m, x1, p_robot)  # engage: the handle anywhere maps onto where the robot is
+    assert np.allclose(target_of(m, offset, x1), p_robot)
+    x2 = x1 + [0.01, 0.0, 0.0]
+    p2 = target_of(m, offset, x2)
+    assert np.allclose(p2 - p_robot, 0.3 * (m.R_world_master @ [0.01, 0.0, 0.0]))
+    # clutch: the hand moves back 40 mm with the robot still, and re-centres on release
+    x3 = x2 - [0.04, 0.0, 0.0]
+    offset = offset_for(m, x3, p2)
+    assert np.allclose(target_of(m, offset, x3), p2)
+    assert np.allclose(target_of(m, offset, x3 + [0.01, 0, 0]) - p2, 0.3 * (m.R_world_master @ [0.01, 0.0, 0.0]))
+
+
+def test_the_force_comes_back_turned_scaled_and_saturated_with_its_covariance():
+    m = TeleopMapping.make(force_scale=4.0, force_limit=1.0, rotation_vector=ROT)
+    C = np.diag([1e-4, 4e-4, 9e-4])
+    F, C_m, cut = force_to_master(m, np.array([0.0, 0.1, -0.05]), C)
+    assert not cut and np.allclose(F, [0.4, 0.0, -0.2])  # world y is the master's x
+    assert np.allclose(np.diag(C_m), 16 * np.array([4e-4, 1e-4, 9e-4]))
+    F, _, cut = force_to_master(m, np.array([0.0, 1.0, 0.0]), C)
+    assert cut and np.isclose(np.linalg.norm(F), 1.0) and np.allclose(F / np.linalg.norm(F), [1.0, 0.0, 0.0])
+
+
+def test_a_round_trip_through_the_rotation_is_exact():
+    m = TeleopMapping.make(rotation_vector=(0.3, 0.2, -0.1))
+    R = Rotation.from_rotvec((0.3, 0.2, -0.1)).as_matrix()
+    assert np.allclose(m.R_world_master, R) and np.allclose(m.rotation_vector, (0.3, 0.2, -0.1))
+
+
+def test_the_target_moves_at_the_speed_bound():
+    a, b = np.zeros(3), np.array([0.003, 0.004, 0.0])
+    assert np.allclose(toward(a, b, 0.001), [0.0006, 0.0008, 0.0])
+    assert np.allclose(toward(a, b, 0.01), b)
+
+
+def test_the_masters_box_maps_into_the_world():
+    m = TeleopMapping.make(scale=0.1, workspace_lo=(-0.05, -0.05, -0.05), workspace_hi=(0.05, 0.05, 0.05))
+    c = workspace_corners(m, np.array([0.0, 0.0, 0.13]))
+    assert c.shape == (8, 3)
+    assert np.allclose(c.min(axis=0), [-0.005, -0.005, 0.125]) and np.allclose(c.max(axis=0), [0.005, 0.005, 0.135])
+
+
+@pytest.mark.parametrize("field, kwargs, text", [
+    ("scale", {"scale": 0.0}, "scale: expected a number in (0, 10]"),
+    ("scale", {"scale": True}, "scale: expected a number"),
+    ("force_limit", {"force_limit": 50.0}, "force_limit"),
+    ("rotation_vector", {"rotation_vector": (0.0, math.nan, 0.0)}, "rotation_vector"),
+    ("workspace_hi", {"workspace_hi": (-0.1, 0.05, 0.05)}, "workspace_hi: every component"),
+])
+def test_a_bad_mapping_is_refused_naming_its_field(field, kwargs, text):
+    with pytest.raises(InvalidRequest, match=field) as info:
+        TeleopMapping.make(**kwargs)
+    assert text in str(info.value)
+
+
+def test_the_fade_takes_its_time_both_ways():
+    level, steps = 1.0, 0
+    while level > 0.0:
+        level = fade(level, 0.01, on=False)
+        steps += 1
+    assert steps == round(FADE_S / 0.01)
+    assert fade(0.0, 0.05, on=True) == pytest.approx(0.05 / FADE_S)
+    assert fade(0.9, 1.0, on=True) == 1.0
+
+
+# --- passivity ----------------------------------------------------------------------------------
+def test_the_observer_sums_the_operators_work():
+    s = PassivityState()
+    s = observe(s, -0.002)  # the operator pushed against the force: energy in
+    s = observe(s, 0.0005)  # the force pushed the hand back: energy out
+    assert s.energy == pytest.approx(0.0015) and s.minimum == 0.0
+    s = observe(s, 0.003)
+    assert s.energy == pytest.approx(-0.0015) and s.minimum == pytest.approx(-0.0015)
+    assert generated([0.0, 0.0015, 0.001], s.energy) == pytest.approx(0.003)
+    assert generated([], 0.2) == 0.0
+
+
+def test_the_controller_damps_exactly_the_deficit_and_no_more():
+    opts = PassivityOptions()
+    dt, v = 0.001, np.array([0.01, 0.0, 0.0])
+    f = np.array([0.5, 0.0, 0.0])  # pushing along the motion: it would take 5e-6 J out this step
+    out, s = passivity_step(PassivityState(energy=2e-6), opts, force_applied=np.zeros(3), displacement=v * dt,
+                            dt=dt, force=f)
+    assert s.alpha > 0.0 and s.active
+    after = s.energy - float(out @ v) * dt
+    assert after == pytest.approx(0.0, abs=1e-15)  # exactly the missing energy dissipated
+    out, s = passivity_step(PassivityState(energy=1.0), opts, force_applied=np.zeros(3), displacement=v * dt,
+                            dt=dt, force=f)
+    assert s.alpha == 0.0 and np.array_equal(out, f)  # enough energy stored: the force as it is
+    out, s = passivity_step(PassivityState(energy=-1.0), opts, force_applied=np.zeros(3), displacement=v * dt,
+                            dt=dt, force=f, enabled=False)
+    assert s.alpha == 0.0 and np.array_equal(out, f)  # the observer alone
+
+
+def _delayed_contact(passivity: bool, *, wall: float = 660.0, delay_periods: int = 2, seconds: float = 3.0):
+    """A hand (400 N/m, 4 N s/m, 0.15 kg) pushes a handle 8 mm towards a wall 3 mm away over
+    1.5 s; the wall's force is computed at 100 Hz from a position a period late and reaches the
+    handle another period late (a 100 Hz link with 20 ms round trip); the master runs the
+    observer and controller at 1 kHz. Returns the handle's positions and the final state."""
+    m, k_hand, b_hand, dt, period = 0.15, 400.0, 4.0, 0.001, 0.01
+    opts = PassivityOptions()
+    x = v = 0.0
+    state, applied, desired, x_prev = PassivityState(), np.zeros(3), 0.0, 0.0
+    up: list[tuple[float, float]] = []
+    down: list[tuple[float, float]] = []
+    seen = 0.0
+    xs = []
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        plan = 0.008 * (0.5 - 0.5 * math.cos(math.pi * min(1.0, t / 1.5)))
+        up.append((t + (delay_periods // 2) * period, x))
+        while up and up[0][0] <= t:
+            seen = up.pop(0)[1]
+        if k % 10 == 0:
+            down.append((t + (delay_periods - delay_periods // 2) * period, -wall * max(0.0, seen - 0.003)))
+        while down and down[0][0] <= t:
+            desired = down.pop(0)[1]
+        f, state = passivity_step(state, opts, force_applied=applied, displacement=np.array([x - x_prev, 0, 0]), dt=dt,
+                                  force=np.array([desired, 0.0, 0.0]), enabled=passivity)
+        applied, x_prev = f, x
+        v += (k_hand * (plan - x) - b_hand * v + f[0]) / m * dt
+        x += v * dt
+        xs.append(x)
+    return np.array(xs), state, opts
+
+
+def test_a_delayed_stiff_wall_oscillates_without_the_controller_and_holds_with_it():
+    xs_off, s_off, _ = _delayed_contact(False)
+    xs_on, s_on, opts = _delayed_contact(True)
+    last = slice(-1000, None)  # the last second: the hand holds still against the wall
+    assert np.ptp(xs_off[last]) > 0.01  # grows into a violent oscillation (tens of mm and more)
+    assert s_off.minimum < -1.0  # the channel produced joules
+    assert np.ptp(xs_on[last]) < 0.3e-3  # with the controller: rests against the wall
+    balance = (400.0 * 0.008 + 660.0 * 0.003) / (400.0 + 660.0)  # hand and wall in equilibrium: 4.89 mm
+    assert abs(xs_on[-1] - balance) < 0.1e-3
+    assert s_on.minimum >= -opts.threshold  # the energy never fell below the threshold
+    assert s_on.dissipated > 0.0
