@@ -227,6 +227,7 @@ async function refreshRuns() {
 let lastRunId = null, plotted = null;
 function render(s) {
   state = s;
+  document.dispatchEvent(new CustomEvent("trirod-state", { detail: s }));  // the other cards' modules (teleop.js)
   const stopped = s.mode === "stopped";
   const lost = !s.robot.connected;
   setText($("pill-mode"), stopped ? "STOPPED" : lost ? "bus lost" : (s.joints.moving ? "moving" : "ready"));

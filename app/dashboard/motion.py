@@ -65,6 +65,8 @@ BAND_REFRESH = math.radians(0.5)
 """The safe band is worked out again once the resting joints differ from its joints by this [rad]."""
 
 
+STREAM_MOVING_S = 0.1
+"""A stream's robot counts as moving until this long after its last setpoint change [s]."""
 STREAM_MAX_DT_S = 0.05
 """The longest time a stream's step may cover [s]: after a late period (a loaded machine) the
 stream catches up by at most this much motion at its speed bound (the servo layer bounds the
@@ -193,6 +195,8 @@ class MotionService:
         """The waypoints still to come of a path being followed."""
         self._stream: SetpointSource | None = None
         """The open stream's source (None: goals and paths)."""
+        self._stream_moved_at = -1e9
+        """``time.monotonic()`` of the stream's latest setpoint change."""
         reading = self.robot.read()  # the robot must answer at start: no server without it
         self._reading = reading
         self._q_goal = reading.q.copy()
@@ -429,6 +433,10 @@ class MotionService:
             except Exception:  # noqa: BLE001 - a source's bug must not stop the control loop
                 log.exception("stream_ended of %s", source.name)
 
+    def _streaming(self) -> bool:
+        """A stream moved the setpoint lately (its robot is moving)."""
+        return self._stream is not None and time.monotonic() - self._stream_moved_at < STREAM_MOVING_S
+
     def _advance_stream(self) -> None:
         """One period of a stream: the source's setpoint, checked against the joint box and the
         step bound, sent as it is; none: hold."""
@@ -469,7 +477,7 @@ class MotionService:
         except TriRodError as exc:  # a lost transaction: the source offers a setpoint again next period
             self._note_fault(f"sending the setpoint failed: {exc}")
             return
-        self._t_setpoint = time.monotonic()  # after the send: the servo layer's speed check counts from here
+        self._t_setpoint = self._stream_moved_at = time.monotonic()  # after the send: the servo layer's speed check counts from here
         self._q_set = q
         self._q_goal = q.copy()
 
@@ -714,7 +722,7 @@ class MotionService:
     def _make_part(self, reading: ServoReading) -> MotionPart:
         q = reading.q
         at_goal = bool(np.max(np.abs(self._q_goal - q)) <= GOAL_TOLERANCE)
-        moving = bool(self._path) or not (np.array_equal(self._q_set, self._q_goal) and at_goal)
+        moving = bool(self._path) or not (np.array_equal(self._q_set, self._q_goal) and at_goal) or self._streaming()
         settled = not moving and bool(np.max(np.abs(reading.velocity)) < SETTLED_SPEED)
         now_mono = time.monotonic()
         self._seq += 1
@@ -734,9 +742,10 @@ class MotionService:
 
     def _publish_if_changed(self, reading: ServoReading) -> None:
         prev = self._part
-        moving = not np.array_equal(self._q_set, self._q_goal)
+        moving = not np.array_equal(self._q_set, self._q_goal) or self._streaming()
         self._model = self._model_at(reading.q, moving=moving, prev=self._model)
-        if not moving and (self._band_q is None or np.max(np.abs(self._band_q - reading.q)) > BAND_REFRESH):
+        if (not moving and self._stream is None  # a master holds the robot: the page's sliders wait
+                and (self._band_q is None or np.max(np.abs(self._band_q - reading.q)) > BAND_REFRESH)):
             self._band_request.set()
         part = self._make_part(reading)
         if _differs(prev, part):

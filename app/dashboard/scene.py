@@ -38,6 +38,9 @@ ARM_RGB = _rgb(90, 100, 120)
 GHOST_RGB = _rgb(70, 150, 255)
 STALE_RGB = _rgb(130, 130, 140)
 FORCE_RGB = _rgb(235, 60, 40)
+TELEOP_RGB = _rgb(60, 200, 160)
+_BOX_EDGES = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+"""The 12 edges of a box whose corners are numbered by the binary digits (x, y, z)."""
 FORCE_SCALE_M_PER_N = 0.20
 """Arrow length per newton of estimated force [m/N] (0.3 N draws a 60 mm arrow)."""
 FORCE_ARROW_MAX_M = 0.10
@@ -116,6 +119,11 @@ class SceneView:
                                          head_length=0.006, visible=False)
         self.force_label = sc.add_label("/estimate/force_label", "", visible=False, anchor="center-left")
         self.frustums: list = []
+        # teleoperation: the master's reach mapped into the world, and the sphere's target
+        self.teleop_box = sc.add_line_segments("/teleop/workspace", points=np.zeros((12, 2, 3), np.float32),
+                                               colors=TELEOP_RGB, thickness=0.0012, visible=False)
+        self.teleop_target = sc.add_icosphere("/teleop/target", radius=0.0015, color=(60, 200, 160),
+                                              cast_shadow=False, receive_shadow=False, visible=False)
 
         gui = server.gui
         with gui.add_folder("View", expand_by_default=False):
@@ -213,8 +221,9 @@ class SceneView:
         stale = public.estimates.force_stale if runs.latest == "force" else public.estimates.joints_stale
         source = self.force_source.value
         fusion = snap.fusion if source != "vision" else None
+        teleop = snap.teleop
         key = (id(m), id(est), stale, self.show_ghost.value, self.show_force.value, self.show_cameras.value, source,
-               None if fusion is None else fusion.seq)
+               None if fusion is None else fusion.seq, None if teleop is None else teleop.seq)
         if key == self._drawn:
             return
         with self.server.atomic():
@@ -242,5 +251,13 @@ class SceneView:
             self.force_label.visible = show_force
             for h in self.frustums:
                 h.visible = self.show_cameras.value
+            corners = None if teleop is None else teleop.workspace_corners
+            if corners is not None:
+                self.teleop_box.points = np.asarray([[corners[a], corners[b]] for a, b in _BOX_EDGES], np.float32)
+            self.teleop_box.visible = corners is not None
+            target = None if teleop is None else teleop.target
+            if target is not None:
+                self.teleop_target.position = tuple(float(x) for x in target)
+            self.teleop_target.visible = target is not None and teleop.holder is not None
         self._drawn = key
         self.server.flush()  # the rods go out now, not at the end of viser's 1/60 s window
