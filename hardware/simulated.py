@@ -61,6 +61,12 @@ class SimulatedWorld:
         self._contact_lock = threading.Lock()
         self._contact: tuple[tuple, Any] | None = None
         """(key, Contact) of the last wall contact solved (its equilibrium warm-starts the next)."""
+        self._exposed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def last_exposure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(true joints [rad], force [N], moment [N m]) of the latest render: what the last
+        frames show (a recording keeps it as the truth of a capture); None before any."""
+        return self._exposed
 
     def set_load(self, force: Sequence[float] = (0.0, 0.0, 0.0), moment: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         """Change the external load on the simulated platform."""
@@ -132,6 +138,7 @@ class SimulatedWorld:
             board = self._board
         q = np.clip(self.true_q(), self.twin.config.joint_min, self.twin.config.joint_max)
         force = self.external_force(q)
+        self._exposed = (q, force, moment)
         if board is not None:
             return self._render_with_board(q, force, moment, *board)
         state = (q.tobytes(), force.tobytes(), moment.tobytes())

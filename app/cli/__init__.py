@@ -13,6 +13,8 @@ import sys
 
 from model.errors import InvalidRequest, NotConverged, TriRodError
 
+from .parser import Parser
+
 # Command modules, in the order they appear in --help.
 COMMAND_MODULES = (
     "app.cli.solve",
@@ -20,14 +22,17 @@ COMMAND_MODULES = (
     "app.cli.estimate",
     "app.cli.bench",
     "app.cli.analysis",
+    "app.cli.design",
     "app.cli.serve",
+    "app.cli.record",
+    "app.cli.replay",
     "app.cli.hardware",
     "app.cli.vision",
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="trirod",
         description="TriRod parallel continuum robot: model, estimation, hardware, dashboard.",
     )

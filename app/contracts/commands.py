@@ -9,6 +9,7 @@ from pydantic import BeforeValidator, Field, StrictStr, field_validator, model_v
 from pydantic import Strict as StrictTypes
 
 from .common import Public, Strict, Vec3
+from .common import integral as _integral
 
 MAX_SIM_FORCE_N = 2.0
 
@@ -115,11 +116,6 @@ Distortion = Annotated[list[_Coefficient], Field(min_length=4, max_length=8, jso
     "oneOf": [{"minItems": 4, "maxItems": 5}, {"minItems": 8, "maxItems": 8}]})]
 
 
-def _integral(v: Any) -> Any:
-    """JSON Schema counts 210.0 as an integer: so does this API (strings and booleans stay refused)."""
-    return int(v) if isinstance(v, float) and v.is_integer() else v
-
-
 Pixels = Annotated[int, Field(ge=16, le=20000), BeforeValidator(_integral), StrictTypes()]
 
 
@@ -197,6 +193,8 @@ class HealthPublic(Public):
     """The server's data directory; null for a caller without the token when one is needed."""
     view: str
     """The 3-D view: 'at /viser/' or why not."""
+    replay: str | None = None
+    """The recording this server replays (``trirod replay``: nothing commands a robot); null: live."""
 
 
 class FieldError(Public):
@@ -211,6 +209,8 @@ class ErrorPublic(Public):
 
     detail: str
     errors: list[FieldError] = Field(default_factory=list)
+    nearest_m: Vec3 | None = Field(None, description="a point the sphere cannot reach (PUT /api/platform): the "
+                                                     "nearest it can, world frame [m]; send it to go there")
 
 
 

@@ -40,6 +40,9 @@ class RobotDriver(Protocol):
     """Short description shown in the UI (e.g. 'simulated XM430 x3')."""
     simulated: bool
     """True when the robot is the simulator (its load can be set: :meth:`set_external_load`)."""
+    replayed: bool
+    """True when the joints come from a recording (``trirod replay``): nothing is commanded, the
+    goal and the setpoint follow the recorded joints."""
 
     def read(self) -> ServoReading:
         """A fresh reading. Raises a ``TriRodError`` when the bus does not answer."""
@@ -94,6 +97,9 @@ class Capture:
     """Unix time of the exposure [s]."""
     monotonic: float
     """``time.monotonic()`` of the exposure [s]."""
+    q_measured: np.ndarray | None = None
+    """The joints the servos read during the exposure (the mean of the readings before and
+    after it) [rad]: a tracked frame's fit starts there."""
 
 
 @runtime_checkable

@@ -30,7 +30,7 @@ from app.version import package_version
 from . import viser_proxy
 from .access import SAFE_METHODS, AccessGuard, AccessRule
 from .api.routes import calibration, cameras, estimations, force, health, joints, platform, simulation, state, stop
-from .api.routes import camera_calibration, model_calibration, teleop
+from .api.routes import asyncapi, camera_calibration, model_calibration, recordings, replay, teleop
 from .calibration import CalibrationService
 from .calibration_sessions import CalibrationSessions
 from .force import ForceStream
@@ -40,6 +40,7 @@ from .limits import BodyLimit
 from .motion import MotionService
 from .parts import SetupPart
 from .previews import PreviewService
+from .recorder import RecorderService
 from .runs import RunService
 from .settings import Settings
 from .setup import Setup, build_setup
@@ -83,7 +84,8 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
                                max_joint_speed=settings.max_joint_speed, path_step=settings.path_check_step,
                                stream_joint_speed=settings.stream_joint_speed)
         hub.publish(motion.initial_part())
-        force_stream = ForceStream(hub, built.config, _servo_calibration(settings))
+        force_stream = ForceStream(hub, built.config, _servo_calibration(settings),
+                                   control_rate_hz=settings.control_rate_hz)
         motion.on_reading.append(force_stream.on_reading)
         teleop_service = TeleopService(hub, motion, force_stream)
         hub.publish(teleop_service.initial_part())
@@ -93,6 +95,11 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         runs = RunService(hub, store, previews, motion=motion, force=force_stream,
                           estimators_unavailable=built.estimators_unavailable)
         hub.publish(runs.initial_part())
+        recorder = RecorderService(hub, settings.recordings_dir, motion=motion, previews=previews, force=force_stream,
+                                   truth=built.truth, live=_live_sink(settings), replay=built.replay is not None)
+        # every reading at the control rate while a force stream client, a recording or a master wants them
+        motion.full_rate_wanted = lambda: (force_stream.has_subscribers() or recorder.recording()
+                                           or teleop_service.holds_master())
         for service in (motion, previews, runs):
             service.start()
         app.state.settings = settings
@@ -103,12 +110,21 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         app.state.runs = runs
         app.state.force = force_stream
         app.state.teleop = teleop_service
+        app.state.recorder = recorder
         app.state.calibration = CalibrationService(hub, previews, settings.saved_calibration_path,
                                                    settings.saved_uncertainty_path)
         app.state.calibration_sessions = CalibrationSessions.build(
             hub, motion, previews, app.state.calibration, settings, board_holder=built.board_holder,
             estimators_unavailable=built.estimators_unavailable)
         app.state.setup_description = built.description
+        app.state.replay = built.replay
+        replay_watch = None
+        if built.replay is not None:  # new previews whenever the replay's clock reaches other frames
+            import threading
+
+            replay_watch = threading.Event()
+            threading.Thread(target=built.replay.watch, args=(previews.refresh, replay_watch),
+                             name="trirod-replay", daemon=True).start()
         app.state.shutdown = asyncio.Event()
         app.state.viser_port = None
         app.state.view_running = False
@@ -122,11 +138,14 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             yield
         finally:
             app.state.shutdown.set()
+            if replay_watch is not None:
+                replay_watch.set()
             if scene is not None:
                 scene.close()
             if server is not None:
                 await asyncio.to_thread(server.stop)
             await proxy.aclose()  # type: ignore[attr-defined]
+            await asyncio.to_thread(recorder.close)  # the file in progress is finished
             await asyncio.to_thread(app.state.calibration_sessions.close)
             await asyncio.to_thread(runs.close)
             await asyncio.to_thread(previews.close)
@@ -143,12 +162,15 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         title="TriRod dashboard API",
         version=package_version(),
         summary="Joints, state, estimations, cameras and calibration of a TriRod (SI units).",
+        description="The WebSockets (the state, the force stream, the 3-D view) are described in AsyncAPI at "
+                    "[/asyncapi.json](/asyncapi.json).",
         lifespan=lifespan,
     )
     app.state.settings = settings
     app.state.access = access = AccessRule.from_settings(settings)
     app.state.viser_port = None
     app.state.started = False
+    app.state.replay = None
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -162,7 +184,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     _install_error_handlers(app)
     for module in (health, state, joints, platform, estimations, cameras, calibration, stop, simulation, force):
         app.include_router(module.router)
-    for module in (camera_calibration, model_calibration, teleop):
+    for module in (camera_calibration, model_calibration, recordings, replay, asyncapi, teleop):
         app.include_router(module.router)
     app.include_router(proxy)
 
@@ -201,14 +223,19 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        extra = {}
+        if isinstance(exc.detail, dict) and isinstance(exc.detail.get("detail"), str):  # a refusal naming a point
+            extra = {"nearest_m": exc.detail["nearest_m"]} if "nearest_m" in exc.detail else {}
+            detail = exc.detail["detail"]
+        else:
+            detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         headers = dict(exc.headers or {})
         if exc.status_code == 400:  # a body FastAPI could not parse (not JSON, not UTF-8): invalid input
             return JSONResponse({"detail": f"the request body is not valid JSON ({detail})", "errors": []},
                                 status_code=422)
         if exc.status_code == 405:  # every method of the path (Starlette names the first route's only)
             headers["Allow"] = ", ".join(_allowed_methods(request))
-        return JSONResponse({"detail": detail, "errors": []}, status_code=exc.status_code, headers=headers)
+        return JSONResponse({"detail": detail, "errors": [], **extra}, status_code=exc.status_code, headers=headers)
 
 
 def _publish_what_is_enforced(app: FastAPI, settings: Settings) -> None:
@@ -265,6 +292,15 @@ def _servo_calibration(settings: Settings):
     from model.servo.calibration import load_servo_calibration
 
     return None if settings.servo_calibration_file is None else load_servo_calibration(settings.servo_calibration_file)
+
+
+def _live_sink(settings: Settings):
+    """Foxglove's live WebSocket on loopback (``--foxglove-port``), else None."""
+    if settings.foxglove_port is None:
+        return None
+    from app.recording.live import FoxgloveLive
+
+    return FoxgloveLive(settings.foxglove_port)
 
 
 def _start_scene(settings: Settings, hub: Hub):

@@ -161,10 +161,14 @@ class TeleopService:
         self._part = TeleopPart(seq=0)
         self._last_session = None
         self._failing = ""
-        force_stream.listeners.append(self._on_force)
+        force_stream.on_message.append(self._on_force)
 
     def initial_part(self) -> TeleopPart:
         return self._part
+
+    def holds_master(self) -> bool:
+        """A master holds control (the motion service then reads at the control rate at rest)."""
+        return self._controller is not None
 
     # ------------------------------------------------------------------ sessions (event loop)
     def connect(self, loop: asyncio.AbstractEventLoop, address: str) -> Session:
@@ -348,20 +352,20 @@ class TeleopService:
             loop.call_soon_threadsafe(self._broadcast, reason)
         self._publish(force=True)
 
-    def _on_force(self, msg, reading) -> None:
+    def _on_force(self, msg) -> None:
         """Every force-stream message (control thread): the holder's force message."""
         controller = self._controller
         if controller is None:
             return
         try:
-            self._force_message(controller, msg, reading)
+            self._force_message(controller, msg)
         except Exception as exc:  # noqa: BLE001 - the force channel must not stop the control loop
             if str(exc) != self._failing:
                 log.exception("teleop force channel")
                 self._failing = str(exc)
 
-    def _force_message(self, controller: TeleopController, msg, reading) -> None:
-        out, t_recv = controller.on_force(msg, reading)
+    def _force_message(self, controller: TeleopController, msg) -> None:
+        out, t_recv = controller.on_force(msg)
         text = out.model_dump_json()
         self._count += 1
         holder = controller.session

@@ -83,16 +83,6 @@ class SessionMapping:
     passivity: bool = True
 
 
-def force_information(band) -> tuple[bool, str]:
-    """Whether a fused force band measures the force: only where its largest sd is below |F|
-    (the force stream's rule for "no force information"); (verdict, why not)."""
-    norm = float(np.linalg.norm(band.force))
-    sd = float(np.max(band.sd))
-    if math.isfinite(norm) and math.isfinite(sd) and sd < norm:
-        return True, ""
-    return False, f"no force information: the band (1 sd {sd:.3f} N) is wider than the force ({norm:.3f} N)"
-
-
 class TeleopController:
     """One holder's control (made when a master takes control, dropped when it lets go)."""
 
@@ -231,9 +221,10 @@ class TeleopController:
         return None if q is q_set else q
 
     # ------------------------------------------------------------------ the force channel
-    def on_force(self, msg, reading) -> tuple[TeleopForce, float | None]:
+    def on_force(self, msg) -> tuple[TeleopForce, float | None]:
         """This period's message to the holder from the force stream's ``msg`` (a
-        :class:`model.fusion.messages.ForceMessage`) and the servo ``reading``; and the receipt
+        :class:`model.fusion.messages.ForceMessage` of this period's servo reading: its time
+        ``t``, joints ``q``, the fused band and its verdict ``information``); and the receipt
         time of the sample it echoes (for the link's residence time)."""
         now = time.monotonic()
         s = self.session.latest
@@ -244,7 +235,7 @@ class TeleopController:
                 self.session.stats.on_silent()
             self._state, self._reason = state, reason
             self._on_state(state, reason)
-        t = float(reading.timestamp)
+        t = float(msg.t)
         dt = 0.0 if self._t_prev is None else max(0.0, t - self._t_prev)
         self._t_prev = t
         # the observer: the work the handle's force did since the last period, as the master reports it
@@ -258,7 +249,7 @@ class TeleopController:
         produced = generated((e for _, e in recent), self._po.energy)
         active = sm.passivity and produced > self.options.threshold
         self._guard = fade(self._guard, dt, on=not active)
-        informative, why = force_information(msg.fused)
+        informative, why = bool(msg.information.force), msg.information.reason  # the force stream's one rule
         F_m, C_m, _ = force_to_master(sm.mapping, msg.fused.force, msg.fused.covariance)
         if informative:
             self._F_info = F_m
@@ -273,7 +264,7 @@ class TeleopController:
             state=state, reason=reason, force_n=_vec(F), sd_n=_vec(np.sqrt(np.clip(np.diag(C_m), 0.0, None))),
             fade=round(self._fade, 6), information=InformationPublic(force=informative, reason=why),
             passivity=self._passivity_public(produced, active),
-            target_m=None if self._target is None else _vec(self._target), q_rad=_vec(reading.q),
+            target_m=None if self._target is None else _vec(self._target), q_rad=_vec(msg.q),
             limited=self._limited if state == "engaged" else "",
         )
         self._last = (produced, active)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from pathlib import Path
 
@@ -45,6 +46,8 @@ def _until(ws, pred, limit: int = 2000) -> dict:
 class _Hand:
     def __init__(self, ws) -> None:
         self.ws, self.seq = ws, 0
+        self._keep: threading.Thread | None = None
+        self._stop = threading.Event()
 
     def send(self, x, *, enable: bool = True, clutch: bool = False) -> float:
         self.seq += 1
@@ -52,6 +55,25 @@ class _Hand:
         self.ws.send_text(json.dumps({"type": "sample", "seq": self.seq, "t": t, "position_m": list(x),
                                       "enable": enable, "clutch": clutch, "work_j": 0.0}))
         return t
+
+    def keep(self, x):
+        """Go on sending ``x`` at 100 Hz (a master does not fall silent while the test reads);
+        returns the seq it starts from."""
+        start = self.seq + 1
+
+        def run():
+            while not self._stop.is_set():
+                self.send(x)
+                time.sleep(0.01)
+
+        self._keep = threading.Thread(target=run, daemon=True)
+        self._keep.start()
+        return start
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._keep is not None:
+            self._keep.join(2)
 
 
 def test_sessions_watch_until_they_take_control_and_one_holds_it_at_a_time(app):
@@ -92,15 +114,16 @@ def test_a_master_moves_the_sphere_and_gets_the_force_of_each_period_back(app):
         # while a master streams, the page's goals are refused (409) and say why
         r = app.put("/api/joints", json={"q_deg": [31.0, 30.0, 30.0]})
         assert r.status_code == 409 and "teleoperation master (e2e" in r.json()["detail"]
-        sent = {}
         for k in range(1, 41):  # 2 mm along x over about 0.4 s
-            sent[hand.seq + 1] = hand.send([0.002 * k / 40, 0.0, 0.0])
+            hand.send([0.002 * k / 40, 0.0, 0.0])
             time.sleep(0.01)
-        for _ in range(30):
-            hand.send([0.002, 0.0, 0.0])
-            time.sleep(0.01)
-        last = _until(ws, lambda m: m["type"] == "force" and m["echo"] is not None and m["echo"]["seq"] == hand.seq)
-        assert last["state"] == "engaged" and last["limited"] == ""
+        first = hand.keep([0.002, 0.0, 0.0])
+        try:
+            time.sleep(0.3)
+            last = _until(ws, lambda m: m["type"] == "force" and m["state"] == "engaged" and m["echo"]["seq"] > first + 20)
+        finally:
+            hand.stop()
+        assert last["limited"] == ""
         assert abs(last["target_m"][0] - target0[0] - 0.002) < 1e-6  # the handle's 2 mm, scale 1
         assert last["q_rad"] != engaged["q_rad"]
         moved = wait_for(lambda: (d := present_deg(app)) != start and d, 5, what="the robot to move")
@@ -195,11 +218,13 @@ def test_the_masters_frame_turns_the_handle(app):
         _until(ws, lambda m: m["type"] == "status" and m["you_hold_control"])
         hand.send([0.0, 0.0, 0.0])
         t0 = _until(ws, lambda m: m["type"] == "force" and m["state"] == "engaged")["target_m"]
-        for _ in range(20):
-            hand.send([0.002, 0.0, 0.0])
-            time.sleep(0.01)
-        m1 = _until(ws, lambda m: m["type"] == "force" and m["echo"] is not None and m["echo"]["seq"] == hand.seq)
-        t1 = m1["target_m"]
+        start = hand.keep([0.002, 0.0, 0.0])
+        try:
+            time.sleep(0.2)
+            t1 = _until(ws, lambda m: m["type"] == "force" and m["state"] == "engaged"
+                        and m["echo"]["seq"] > start + 10)["target_m"]
+        finally:
+            hand.stop()
         assert abs(t1[1] - t0[1] - 0.001) < 1e-6 and abs(t1[0] - t0[0]) < 1e-9
         ws.send_text(json.dumps({"type": "release"}))
         _until(ws, lambda m: m["type"] == "status" and m["holder"] is None)

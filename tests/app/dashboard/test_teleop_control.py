@@ -7,15 +7,13 @@ beyond the workspace stops at the last safe step, and the force channel follows 
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 
 from app.dashboard.teleop import Session
 from app.dashboard.teleop_control import SILENT_AFTER_S, Sample, SessionMapping, TeleopController
 from model import DEFAULT_CONFIG, solve
-from model.fusion.messages import ForceBand, ForceMessage
+from model.fusion.messages import ForceBand, ForceMessage, force_verdict
 from model.teleop import FADE_S, PassivityOptions, TeleopMapping
 
 HOME = np.radians([30.0, 30.0, 30.0])
@@ -62,13 +60,14 @@ class Rig:
             self.q = q
             self.sent.append(q)
         band = fused or ForceBand(np.zeros(3), np.eye(3) * 4.0)
-        msg = ForceMessage(self.seq, self.now, None, band, None, None, None, (), None, self.q)
+        msg = ForceMessage(self.seq, self.now, None, band, None, None, None, (), None, self.q,
+                           information=force_verdict(band))
         import app.dashboard.teleop_control as tc
 
         real = tc.time.monotonic
         tc.time.monotonic = lambda: self.now  # the force channel reads the clock: ours
         try:
-            out, _ = self.ctl.on_force(msg, SimpleNamespace(timestamp=self.now, q=self.q))
+            out, _ = self.ctl.on_force(msg)
         finally:
             tc.time.monotonic = real
         return q, out

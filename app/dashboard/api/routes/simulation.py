@@ -7,7 +7,7 @@ from fastapi import APIRouter
 from app.contracts.commands import SimulationLoad, SimulationPublic, SimulationWall
 from model.mechanics.contact import SpringWall
 
-from ..deps import HubDep, MotionDep, TokenDep
+from ..deps import CommandsRobotDep, HubDep, MotionDep, TokenDep
 from ._common import await_service, errors
 
 router = APIRouter(prefix="/api/simulation", tags=["simulation"])
@@ -35,7 +35,8 @@ def get_simulation(hub: HubDep, motion: MotionDep) -> SimulationPublic:
 
 @router.put("/load", response_model=SimulationPublic,
             responses=errors(401, 409, 413, 422, 503, e409="the robot is not simulated"))
-async def put_load(body: SimulationLoad, motion: MotionDep, hub: HubDep, _auth: TokenDep) -> SimulationPublic:
+async def put_load(body: SimulationLoad, motion: MotionDep, hub: HubDep, _auth: TokenDep,
+                   _robot: CommandsRobotDep) -> SimulationPublic:
     """Hang a load on the simulated sphere (e.g. ``[0, 0, -0.3]``: a 30.6 g mass): the servos and
     the twin's images follow it, the estimators do not know it (the paper's load experiment)."""
     force = await await_service(motion.set_sim_load(body.force_n))
@@ -45,7 +46,8 @@ async def put_load(body: SimulationLoad, motion: MotionDep, hub: HubDep, _auth: 
 
 @router.put("/wall", response_model=SimulationPublic,
             responses=errors(401, 409, 413, 422, 503, e409="the robot is not simulated"))
-async def put_wall(body: SimulationWall, motion: MotionDep, hub: HubDep, _auth: TokenDep) -> SimulationPublic:
+async def put_wall(body: SimulationWall, motion: MotionDep, hub: HubDep, _auth: TokenDep,
+                   _robot: CommandsRobotDep) -> SimulationPublic:
     """Put a spring wall in the simulated world: a plane through ``point_m`` whose side along
     ``normal`` is free; the sphere's centre beyond it by ``d`` is pushed back with
     ``stiffness_n_m * d`` (at most 3 N: the wall then gives way). Its force adds to the load;
@@ -57,7 +59,7 @@ async def put_wall(body: SimulationWall, motion: MotionDep, hub: HubDep, _auth: 
 
 @router.delete("/wall", response_model=SimulationPublic,
                responses=errors(401, 409, 503, e409="the robot is not simulated"))
-async def delete_wall(motion: MotionDep, hub: HubDep, _auth: TokenDep) -> SimulationPublic:
+async def delete_wall(motion: MotionDep, hub: HubDep, _auth: TokenDep, _robot: CommandsRobotDep) -> SimulationPublic:
     """Take the spring wall away."""
     await await_service(motion.set_sim_wall(None))
     return _public(hub, motion).model_copy(update={"wall": None})
