@@ -59,7 +59,8 @@
     set(rows.mapping, m ? `x ${m.scale} position, x ${m.force_scale} force (at most ${m.force_limit_n} N), ` +
                           `guard ${m.passivity ? "on" : "off"}` : "-");
     const st = t.stats || t.last_session;
-    set(rows.link, st ? `${ms(st.rtt_ms)} p50 / p95` + (t.stats ? "" : " (last session)") : "-");
+    set(rows.link, st && st.rtt_ms.p95 !== null ? `${ms(st.rtt_ms)} p50 / p95` + (t.stats ? "" : " (last session)")
+                                                 : "- (the master reports its round trips in its samples)");
     set(rows.rate, st ? `${st.samples_received} received, ${st.samples_lost} lost, interval ${ms(st.sample_interval_ms)}, ` +
                         `jitter ${st.sample_jitter_ms === null ? "-" : st.sample_jitter_ms.toFixed(2) + " ms"}` : "-");
     const p = t.passivity;

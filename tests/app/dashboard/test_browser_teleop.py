@@ -1,0 +1,121 @@
+"""The "Teleoperation" card in headless Chromium (Playwright) on a portrait tablet: it shows the
+master that holds control and its energy; "Take control" asks before it takes control over,
+"Release" gives it back (test_browser.py's setup: Debian's Chromium, skipped with the reason
+when it or playwright is missing)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from .._dashboard import LiveServer, free_port, make_settings
+from ..conftest_helpers import wait_for
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts" / "dashboard"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+W, H = 820, 1180
+
+if not os.path.exists(CHROMIUM):
+    pytest.skip(f"Chromium not installed at {CHROMIUM} (make browser installs it as root)", allow_module_level=True)
+sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    settings = make_settings(tmp_path_factory.mktemp("browser-teleop"), port=free_port(), sim_force=(0.0, 0.0, 0.0))
+    with LiveServer(settings) as server:
+        yield server
+
+
+class _Master:
+    """A master in a thread: takes control, streams a still handle at 200 Hz, keeps every message."""
+
+    def __init__(self, url: str) -> None:
+        from websockets.sync.client import connect
+
+        self.ws = connect(url.replace("http", "ws", 1) + "/api/teleop", compression=None)
+        self.messages: list[dict] = []
+        self.stop = threading.Event()
+        threading.Thread(target=self._read, daemon=True).start()
+        self.ws.send(json.dumps({"type": "hello", "name": "bench arm"}))
+        self.ws.send(json.dumps({"type": "take"}))
+        threading.Thread(target=self._send, daemon=True).start()
+
+    def _read(self) -> None:
+        try:
+            for raw in self.ws:
+                self.messages.append(json.loads(raw))
+        except Exception:  # noqa: BLE001 - closed
+            pass
+
+    def _send(self) -> None:
+        seq = 0
+        while not self.stop.is_set():
+            seq += 1
+            try:
+                self.ws.send(json.dumps({"type": "sample", "seq": seq, "t": time.monotonic(),
+                                         "position_m": [0.0, 0.0, 0.0], "enable": True, "work_j": 0.0}))
+            except Exception:  # noqa: BLE001 - closed
+                return
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.ws.close()
+
+
+def test_the_card_shows_the_master_and_takes_control_over_only_when_asked_to(live):
+    profile = tempfile.mkdtemp(prefix="trirod-chromium-")
+    master = None
+    with sync_api.sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True, args=ARGS,
+                                                   has_touch=True, viewport={"width": W, "height": H})
+        ctx.set_default_timeout(30_000)
+        try:
+            page = ctx.new_page()
+            page.goto(live.url + "/")
+            wait_for(lambda: page.locator("#pill-mode").inner_text() in ("ready", "moving"), 20, what="the state")
+            assert page.locator("#tele-summary").inner_text() == "nobody holds control"
+            page.locator("#card-teleop > summary").click()
+            master = _Master(live.url)
+            wait_for(lambda: "bench arm holds control" in page.locator("#tele-summary").inner_text(), 20,
+                     what="the card to name the master")
+            wait_for(lambda: "mJ" in page.locator("#card-teleop").inner_text(), 10, what="the energy")
+            ARTIFACTS.mkdir(parents=True, exist_ok=True)
+            page.locator("#card-teleop").screenshot(path=str(ARTIFACTS / "teleop-card.png"))
+            dialogs: list[str] = []
+
+            def answer(d):
+                dialogs.append(d.message)
+                d.dismiss() if len(dialogs) == 1 else d.accept()
+
+            page.on("dialog", answer)
+            page.locator("#tele-take").click()  # first asked and declined: the master keeps control
+            wait_for(lambda: len(dialogs) > 0, 10, what="the question")
+            assert "control is held by bench arm" in dialogs[0]
+            time.sleep(0.5)
+            assert "bench arm holds control" in page.locator("#tele-summary").inner_text()
+            page.locator("#tele-take").click()  # asked again and accepted
+            wait_for(lambda: "this page holds control" in page.locator("#tele-summary").inner_text(), 20,
+                     what="the page to hold control")
+            wait_for(lambda: any(m["type"] == "status" and "taken over by dashboard page" in m["reason"]
+                                 for m in master.messages), 10, what="the master to be told")
+            page.locator("#tele-release").click()
+            wait_for(lambda: page.locator("#tele-summary").inner_text() == "nobody holds control", 20,
+                     what="control released")
+        finally:
+            if master is not None:
+                master.close()
+            ctx.close()
+    shutil.rmtree(profile, ignore_errors=True)
