@@ -75,6 +75,16 @@ class _Master:
         self.ws.close()
 
 
+def _wait_for_dialogs(page, dialogs: list[str], n: int, timeout_s: float = 30.0) -> None:
+    """Wait until ``n`` dialogs were answered. Playwright's sync API runs event handlers only
+    inside its own calls, so the wait is one of them (a plain sleep would never see a dialog)."""
+    deadline = time.monotonic() + timeout_s
+    while len(dialogs) < n:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{n} dialog(s) expected within {timeout_s:.0f} s, {len(dialogs)} came")
+        page.wait_for_timeout(50)
+
+
 def test_the_card_shows_the_master_and_takes_control_over_only_when_asked_to(live):
     profile = tempfile.mkdtemp(prefix="trirod-chromium-")
     master = None
@@ -102,11 +112,12 @@ def test_the_card_shows_the_master_and_takes_control_over_only_when_asked_to(liv
 
             page.on("dialog", answer)
             page.locator("#tele-take").click()  # first asked and declined: the master keeps control
-            wait_for(lambda: len(dialogs) > 0, 10, what="the question")
+            _wait_for_dialogs(page, dialogs, 1)
             assert "control is held by bench arm" in dialogs[0]
             time.sleep(0.5)
             assert "bench arm holds control" in page.locator("#tele-summary").inner_text()
             page.locator("#tele-take").click()  # asked again and accepted
+            _wait_for_dialogs(page, dialogs, 2)
             wait_for(lambda: "this page holds control" in page.locator("#tele-summary").inner_text(), 20,
                      what="the page to hold control")
             wait_for(lambda: any(m["type"] == "status" and "taken over by dashboard page" in m["reason"]
