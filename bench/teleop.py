@@ -4,7 +4,9 @@ Starts ``trirod serve`` (simulated robot, twin seed ``--seed``, servos calibrate
 ``trirod calibrate servos`` on the same twin) in a subprocess on a loopback port
 (``TRIROD_BENCH_PORT``, else a free one), then a master in this process: a 1 kHz client whose
 virtual operator moves the handle (a rigid hand for free motion, a hand of stiffness 400 N/m,
-damping 4 N s/m and 0.15 kg against the rendered force for contact). Cases (``--case``):
+damping 4 N s/m and 0.15 kg against the rendered force for contact; the device's loop keeps
+its 1 ms steps when this process runs late, as a real device's real-time loop does). Cases
+(``--case``):
 
 - ``sinusoid``: 1 Hz, 10 mm amplitude along x, y and z (scale 1). Sphere tracking error: the
   twin's true sphere (its rods at the servos' joints of every period, solved after the run)
@@ -17,8 +19,9 @@ damping 4 N s/m and 0.15 kg against the rendered force for contact). Cases (``--
 - ``steps``: 3 mm steps of the handle; rise time, settled error.
 - ``hung_load``: the handle held still at the home pose, the unloaded reference set there, a
   tared force tracking run on (vision at camera rate, fused), then loads of 0.1, 0.3, 0.5 N hung
-  through ``PUT /api/simulation/load``: the rendered force against the twin's true force.
-  Baseline: the same loads without vision tracking.
+  through ``PUT /api/simulation/load``: the rendered force against the twin's true force, settled
+  (from ``SETTLE_S`` after each change), over every period, and each load's time to within
+  20 mN. Baseline: the same loads without vision tracking.
 - ``wall``: a spring wall (1000 N/m) 3 mm in +x; the hand pushes 8 mm into it (force scale 3),
   holds, comes back: with the passivity controller, and without it (baseline): the observer's
   energy, the handle's oscillation while it holds in contact, the rendered force against the
@@ -59,6 +62,11 @@ CASES = ("sinusoid", "steps", "hung_load", "wall", "silent", "disconnect")
 HOME_Q_DEG = (30.0, 30.0, 30.0)
 TARGETS = {"tracking_p95_m": 0.5e-3, "rtt_p95_s": 0.020, "force_mean_error_n": 0.020, "hold_s": 0.100}
 G = 9.81
+SETTLE_S = 1.5
+"""The hung-load case's settled periods start this long after a change of load [s]: a tared
+vision estimate of the new load needs two frame sets (the filter's gate takes a change once a
+second estimate agrees) and its latency; the periods before are the step response, reported
+apart (the mean over every period and the time to within 20 mN of each load)."""
 
 
 def log(msg: str) -> None:
@@ -206,10 +214,13 @@ class Master:
         self.send({"type": "take"})
         self.wait_for(lambda m: m["type"] == "status" and m["you_hold_control"], 5.0)
 
-    def sample(self, x: np.ndarray, enable: bool = True, clutch: bool = False) -> None:
+    def sample(self, x: np.ndarray, enable: bool = True, clutch: bool = False, *, t: float | None = None) -> None:
+        """Send the handle at ``x`` [m]; ``t``: the instant of the device's loop it belongs to
+        (default now). The observer and controller step over the time since the previous one."""
         from model.teleop import passivity_step
 
-        t = time.monotonic()
+        t_sent = time.monotonic()
+        t = t_sent if t is None else float(t)
         x = np.asarray(x, dtype=float)
         dx = np.zeros(3) if self._x_prev is None else x - self._x_prev
         dt = 0.0 if self._t_prev is None else t - self._t_prev
@@ -218,7 +229,7 @@ class Master:
                                                 dt=dt, force=self.force, enabled=self.passivity)
         self.rendered_log.append((t, self.rendered.copy()))
         self._x_prev, self._t_prev = x, t
-        msg = {"type": "sample", "seq": self.seq, "t": t, "position_m": [float(v) for v in x], "enable": enable,
+        msg = {"type": "sample", "seq": self.seq, "t": t_sent, "position_m": [float(v) for v in x], "enable": enable,
                "clutch": clutch, "work_j": work}
         if self.rtt is not None:
             msg["rtt_s"] = round(self.rtt, 6)
@@ -228,26 +239,25 @@ class Master:
 
     def run(self, operator: Callable[[float, float, np.ndarray], tuple[np.ndarray, bool]], duration: float,
             rate: float = 1000.0) -> None:
-        """``operator(t, dt, rendered) -> (x, enable)`` every 1/rate s for ``duration`` s (``rendered``:
-        the force the handle applies to the hand now)."""
+        """``operator(t, dt, rendered) -> (x, enable)`` every ``1 / rate`` s of the device's clock for
+        ``duration`` s (``rendered``: the force the handle applies to the hand now). A haptic
+        device's loop is hard real-time: when this process runs late (a loaded machine) the steps
+        it missed are run at once, each at its own instant and ``dt``, and all sent (the hand's
+        physics and the passivity controller never take a longer step than the device's; the
+        round trip of a sample counts from when it was sent)."""
+        step = 1.0 / rate
+        n = int(round(duration * rate))
         t0 = time.monotonic()
-        period = 1.0 / rate
-        nxt = t0
-        last = t0
-        while True:
-            now = time.monotonic()
-            t = now - t0
-            if t >= duration:
-                return
-            x, enable = operator(t, now - last, self.rendered)
-            last = now
-            self.sample(x, enable)
-            nxt += period
-            delay = nxt - time.monotonic()
+        k = 0
+        while k < n:
+            due = min(n, int((time.monotonic() - t0) / step) + 1)
+            while k < due:
+                x, enable = operator(k * step, step, self.rendered)
+                self.sample(x, enable, t=t0 + k * step)
+                k += 1
+            delay = t0 + k * step - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            else:
-                nxt = time.monotonic()
 
     def close(self) -> None:
         try:
@@ -275,7 +285,7 @@ class Hand:
         self.v = np.zeros(3)
 
     def __call__(self, t: float, dt: float, force: np.ndarray) -> tuple[np.ndarray, bool]:
-        dt = min(max(dt, 0.0), 0.005)
+        dt = max(dt, 0.0)
         a = (self.k * (self.plan(t) - self.x) - self.b * self.v + force) / self.m
         self.v = self.v + a * dt
         self.x = self.x + self.v * dt
@@ -544,9 +554,11 @@ def _load_schedule(server: Server, master: Master, loads: list[float], hold: flo
 
 def _transparency(master: Master, schedule: list[tuple[float, np.ndarray]], force_scale: float, *,
                   skip: float) -> dict[str, Any]:
-    """Rendered force (back in the world frame, unscaled) against the true load."""
+    """Rendered force (back in the world frame, unscaled) against the true load: over every
+    period, over the periods ``skip`` s or more after a change of load (settled), and per load."""
     times = [t for t, _ in schedule]
     all_err, settled_err, info = [], [], []
+    per: dict[int, dict[str, list]] = {}
     for t, m in master.forces(times[0], times[-1]):
         k = int(np.searchsorted(times, m["t"], side="right")) - 1
         true = schedule[k][1]
@@ -554,12 +566,24 @@ def _transparency(master: Master, schedule: list[tuple[float, np.ndarray]], forc
         e = float(np.linalg.norm(rendered - true))
         all_err.append(e)
         info.append(m["information"]["force"])
+        seg = per.setdefault(k, {"err": [], "settled": [], "info": [], "fz": [], "within": None})
+        if seg["within"] is None and e <= TARGETS["force_mean_error_n"]:
+            seg["within"] = m["t"] - times[k]
+        seg["err"].append(e)
+        seg["info"].append(m["information"]["force"])
         if m["t"] - times[k] >= skip:
             settled_err.append(e)
+            seg["settled"].append(e)
+            seg["fz"].append(float(rendered[2]))
+    loads = [{"true_n": schedule[k][1].tolist(), "mean_error_n": float(np.mean(v["err"])),
+              "mean_error_settled_n": float(np.mean(v["settled"])) if v["settled"] else None,
+              "rendered_z_settled_n": float(np.mean(v["fz"])) if v["fz"] else None,
+              "first_within_20mn_after_s": v["within"],
+              "information_fraction": float(np.mean(v["info"]))} for k, v in sorted(per.items())]
     return {"mean_error_n": float(np.mean(all_err)) if all_err else None,
             "mean_error_settled_n": float(np.mean(settled_err)) if settled_err else None,
             "p95_error_settled_n": _pct(settled_err, 95), "information_fraction": float(np.mean(info)) if info else None,
-            "periods": len(all_err)}
+            "periods": len(all_err), "settle_s": skip, "per_load": loads}
 
 
 def case_hung_load(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
@@ -571,7 +595,7 @@ def case_hung_load(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
     master, _ = _engaged_master(server)
     # baseline first: no vision, the servos at rest (their currents inside the stiction band)
     sched = _load_schedule(server, master, loads, hold)
-    out["without_vision"] = _transparency(master, sched, 1.0, skip=0.5)
+    out["without_vision"] = _transparency(master, sched, 1.0, skip=SETTLE_S)
     # the unloaded reference here, then tared force tracking while the loads hang
     ref = server.ok("POST", "/api/estimations", {"kind": "joints", "options": {"set_reference": True}})
     _wait_run(server, ref["id"], master)
@@ -587,7 +611,7 @@ def case_hung_load(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
     rate_t0 = time.monotonic()
     sched = _load_schedule(server, master, loads, hold)
     run = server.ok("GET", f"/api/estimations/{track['id']}")
-    out["with_vision"] = _transparency(master, sched, 1.0, skip=0.5)
+    out["with_vision"] = _transparency(master, sched, 1.0, skip=SETTLE_S)
     out["with_vision"]["tracking_rate_hz"] = run.get("rate_hz")
     out["rtt_with_vision"] = rtt_figures(master, rate_t0, time.monotonic())
     server.request("DELETE", f"/api/estimations/{track['id']}")
@@ -809,18 +833,27 @@ def _verdict(r: dict[str, Any]) -> dict[str, Any]:
     """Each target against what was measured (None where its case did not run)."""
     v: dict[str, Any] = {}
     if "sinusoid" in r:
-        p95 = max(r["sinusoid"][a]["tracking"]["aligned_p95_m"] for a in "xyz")
-        v["tracking_p95_aligned_m"] = {"value": p95, "target": TARGETS["tracking_p95_m"], "met": p95 <= TARGETS["tracking_p95_m"]}
+        for kind in ("aligned", "raw"):
+            p95 = max(r["sinusoid"][a]["tracking"][f"{kind}_p95_m"] for a in "xyz")
+            v[f"tracking_p95_{kind}_m"] = {"value": p95, "target": TARGETS["tracking_p95_m"],
+                                           "met": p95 <= TARGETS["tracking_p95_m"]}
         rtt = max(r["sinusoid"][a]["rtt"]["p95_s"] for a in "xyz")
         v["rtt_p95_s"] = {"value": rtt, "target": TARGETS["rtt_p95_s"], "met": rtt <= TARGETS["rtt_p95_s"]}
     if "hung_load" in r:
-        e = r["hung_load"]["with_vision"]["mean_error_n"]
-        v["force_mean_error_n"] = {"value": e, "target": TARGETS["force_mean_error_n"],
-                                   "met": e is not None and e <= TARGETS["force_mean_error_n"]}
+        w = r["hung_load"]["with_vision"]
+        e = w["mean_error_settled_n"]
+        v["force_mean_error_settled_n"] = {"value": e, "target": TARGETS["force_mean_error_n"],
+                                           "met": e is not None and e <= TARGETS["force_mean_error_n"],
+                                           "settled_after_s": w["settle_s"]}
+        e = w["mean_error_n"]
+        v["force_mean_error_every_period_n"] = {"value": e, "target": TARGETS["force_mean_error_n"],
+                                                "met": e is not None and e <= TARGETS["force_mean_error_n"]}
     if "wall" in r:
         w = r["wall"]["passivity_on"]
         v["passivity_never_below_threshold"] = {"value": w["energy_min_j"], "target": -w["threshold_j"],
                                                 "met": w["periods_below_threshold"] == 0}
+        v["wall_handle_p2p_in_contact_m"] = {"value": w["handle_p2p_in_contact_m"],
+                                             "without_passivity": r["wall"]["passivity_off"]["handle_p2p_in_contact_m"]}
     holds = [r[c]["robot_holds_after_s"] for c in ("silent", "disconnect") if c in r]
     if holds:
         v["hold_s"] = {"value": max(holds), "target": TARGETS["hold_s"], "met": max(holds) <= TARGETS["hold_s"]}

@@ -29,7 +29,7 @@ import time
 
 SILENT_S = 0.1  # no force message for this long: fade the force out (the link is gone)
 FADE_S = 0.2
-ALPHA_MAX = 100.0  # N s/m, the damper's bound (Hannaford & Ryu's passivity controller)
+ALPHA_MAX = 100.0  # N s/m, damping always allowed; beyond it only as much as cancels the force's push
 MIN_SPEED = 1e-4  # m/s
 
 
@@ -59,7 +59,8 @@ class Passivity:
         predicted = self.energy - sum(f * c for f, c in zip(desired, v)) * dt
         if predicted >= 0 or speed2 <= MIN_SPEED ** 2:
             return list(desired)
-        alpha = min(ALPHA_MAX, -predicted / (dt * speed2))
+        bound = max(ALPHA_MAX, math.sqrt(sum(f * f for f in desired) / speed2))  # |alpha v| <= max(ALPHA_MAX |v|, |F|)
+        alpha = min(bound, -predicted / (dt * speed2))
         return [f - alpha * c for f, c in zip(desired, v)]
 
 
@@ -89,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     last_force_at = [time.monotonic()]
     rtt: list[float] = []
     states: dict[str, int] = {}
+    targets: list[list[float]] = []  # the sphere's target of the engaged periods [m]
+    limited: list[str] = []  # why the target was not where the handle maps it, when it was not
     status: list[dict] = []
     errors: list[str] = []
     got_status = threading.Event()
@@ -103,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
                     states[m["state"]] = states.get(m["state"], 0) + 1
                     if m["state"] == "engaged" and m["echo"] is not None:
                         rtt.append(time.monotonic() - m["echo"]["t"])  # same clock: our own
+                        if m["target_m"] is not None:
+                            targets.append(m["target_m"])
+                        if m["limited"]:
+                            limited[:] = [m["limited"]]
                 elif m["type"] == "status":
                     status.append(m)
                     got_status.set()
@@ -155,7 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - a refused handshake (401/403), a closed channel
         print(f"teleop_client: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    travel = (max(t[0] for t in targets) - min(t[0] for t in targets)) if targets else 0.0
     summary = {"samples": seq, "force_messages": sum(states.values()), "states": states,
+               "target_travel_x_mm": 1e3 * travel, "last_limited": limited[0] if limited else "",
                "rtt_ms": {"p50": 1e3 * statistics.median(rtt), "p95": 1e3 * _pct(rtt, 95)} if rtt else None,
                "energy_min_j": po.minimum, "errors": errors}
     if args.json:
@@ -164,7 +173,10 @@ def main(argv: list[str] | None = None) -> int:
         r = summary["rtt_ms"]
         print(f"{seq} samples, {summary['force_messages']} force messages {states}; round trip "
               + (f"p50 {r['p50']:.1f} ms, p95 {r['p95']:.1f} ms" if r else "-")
-              + f"; passivity energy min {po.minimum * 1e3:.3f} mJ", file=sys.stderr)
+              + f"; passivity energy min {po.minimum * 1e3:.3f} mJ; the sphere's target travelled "
+              f"{summary['target_travel_x_mm']:.2f} mm in x", file=sys.stderr)
+        if summary["last_limited"]:
+            print(f"limited: {summary['last_limited']}", file=sys.stderr)
     return 0
 
 

@@ -6,7 +6,9 @@ into a network at a port, ``E(n) = sum_k f(k) v(k) dT``; the network is passive 
 goes negative. When it would, a *passivity controller* (PC), a variable damper ``alpha(n) =
 -E(n) / (dT v(n)^2)``, dissipates exactly the energy the network produced. For a port of
 impedance causality (velocity in, force out: a haptic handle rendering a force while it moves)
-the damper is in series with the force: ``f_out = f - alpha v``.
+the damper is in series with the force: ``f_out = f - alpha v``. Its force ``alpha |v|`` is
+bounded by ``max(alpha_max |v|, |f|)``: the damper may cancel the desired force's push, never
+push by itself.
 
 The port is the master's handle; the network behind it is everything from the master's link to
 the robot's environment, delays included. The controller must act where the handle's velocity
@@ -39,8 +41,11 @@ class PassivityOptions:
     """Energy the channel may produce before it counts as active [J]: a master's damper falls
     behind by a fraction of this when the handle hits a contact (1 N over 1 mm is 1 mJ)."""
     alpha_max: float = 100.0
-    """Largest damping the controller adds [N s/m] (at 1 kHz a 0.15 kg handle stays well
-    inside the explicit damper's stability bound, 2 m / dT = 300 N s/m)."""
+    """Damping the controller may always add [N s/m] (at 1 kHz a 0.15 kg handle stays well
+    inside the explicit damper's stability bound, 2 m / dT = 300 N s/m). Beyond it, only as much
+    as cancels the desired force's own push along the handle's motion (the damper's force then
+    is at most the force's: no push of its own), so a slow handle against a large force stays
+    passive too (a fixed cap lets the energy fall by up to ``|F|^2 / (4 alpha_max)`` a second)."""
     min_speed: float = 1e-4
     """Below this handle speed no damping is added [m/s] (the damper needs motion to act on)."""
     window_s: float = 0.5
@@ -95,7 +100,8 @@ def passivity_step(state: PassivityState, options: PassivityOptions, *, force_ap
         speed2 = float(v @ v)
         predicted = observed.energy - float(f @ v) * dt  # after this step if the handle keeps its velocity
         if predicted < 0.0 and speed2 > options.min_speed ** 2:
-            alpha = min(options.alpha_max, -predicted / (dt * speed2))
+            bound = max(options.alpha_max, float(np.linalg.norm(f)) / math.sqrt(speed2))
+            alpha = min(bound, -predicted / (dt * speed2))
             out = f - alpha * v
             dissipated += alpha * speed2 * dt
     return out, PassivityState(observed.energy, alpha, dissipated, observed.minimum)

@@ -133,6 +133,20 @@ def test_the_controller_damps_exactly_the_deficit_and_no_more():
     assert s.alpha == 0.0 and np.array_equal(out, f)  # the observer alone
 
 
+def test_a_slow_handle_against_a_large_force_stays_passive_and_the_damper_never_pushes():
+    opts = PassivityOptions()
+    dt, v = 0.001, np.array([0.002, 0.0, 0.0])  # 2 mm/s: alpha_max alone would damp 0.2 N of the 3 N
+    f = np.array([3.0, 0.0, 0.0])
+    out, s = passivity_step(PassivityState(energy=0.0), opts, force_applied=np.zeros(3), displacement=v * dt,
+                            dt=dt, force=f)
+    assert s.alpha > opts.alpha_max
+    assert s.energy - float(out @ v) * dt == pytest.approx(0.0, abs=1e-15)  # still passive
+    assert np.linalg.norm(f - out) <= np.linalg.norm(f) + 1e-12  # the damper cancels the push, adds none
+    out, s = passivity_step(PassivityState(energy=-1.0), opts, force_applied=np.zeros(3), displacement=v * dt,
+                            dt=dt, force=f)  # a deficit from before: bounded by the force all the same
+    assert np.linalg.norm(f - out) == pytest.approx(np.linalg.norm(f))
+
+
 def _delayed_contact(passivity: bool, *, wall: float = 660.0, delay_periods: int = 2, seconds: float = 3.0):
     """A hand (400 N/m, 4 N s/m, 0.15 kg) pushes a handle 8 mm towards a wall 3 mm away over
     1.5 s; the wall's force is computed at 100 Hz from a position a period late and reaches the
