@@ -70,8 +70,8 @@ class ForceStream:
         self._published = None
         self._failing = ""
         self.on_message: list = []
-        """Callables ``f(message)`` run in the control thread with every message (a recorder);
-        they must be quick and must not raise."""
+        """Callables ``f(message)`` run in the control thread with every message (a recorder,
+        the teleoperation's force channel); they must be quick and must not raise."""
 
     # ------------------------------------------------------------------ the control thread
     def on_reading(self, reading: ServoReading, _part=None) -> None:

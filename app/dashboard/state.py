@@ -24,6 +24,7 @@ from app.contracts.state import (
     SphereMeasuredState,
     StatePublic,
     StopState,
+    TeleopState,
 )
 
 from .parts import GOAL_TOLERANCE, EstimateView, SphereView
@@ -87,6 +88,7 @@ def public_state(snap) -> StatePublic:
         estimators_unavailable=runs.estimators_unavailable,
         simulation=None if m.sim_force is None else SimulationState(force_n=vec(m.sim_force)),
         force_sources=None if snap.fusion is None else _sources(snap.fusion.message),
+        teleop=None if snap.teleop is None else _teleop(snap.teleop),
         message=max((m.message_time, m.message), (runs.message_time, runs.message))[1],
     )
 
@@ -115,3 +117,12 @@ def _sources(msg) -> ForceSourcesState:
                              sources=list(msg.sources), vision_age_s=msg.vision_age_s,
                              information=ForceInformationState(**msg.information.to_dict()),
                              servo_model=ServoModelState(**msg.servo_model.to_dict()))
+
+
+def _teleop(part) -> TeleopState:
+    return TeleopState(
+        holder=part.holder, state=part.state, reason=part.reason, mapping=part.mapping,
+        workspace_corners_m=None if part.workspace_corners is None else [vec(c) for c in part.workspace_corners],
+        target_m=vec(part.target), passivity=part.passivity, stats=part.stats, sessions=part.sessions,
+        last_session=part.last_session,
+    )

@@ -661,3 +661,7 @@ def test_the_websockets_are_described_in_asyncapi_beside_the_openapi(home):
         validator("ForceMessage").validate(json.loads(ws.receive_text()))
     with home.websocket_connect("/api/state/ws") as ws:
         validator("StatePublic").validate(json.loads(ws.receive_text()))
+    with home.websocket_connect("/api/teleop") as ws:
+        validator("TeleopServerMessage").validate(json.loads(ws.receive_text()))
+    validator("TeleopClientMessage").validate({"type": "sample", "seq": 1, "t": 0.5, "position_m": [0, 0, 0.01],
+                                               "enable": True})

@@ -1,7 +1,8 @@
 """``GET /asyncapi.json``: the WebSockets described where a client finds them, beside
 ``/openapi.json`` (OpenAPI has no words for a WebSocket): an AsyncAPI 3.0 document whose
 message payloads are the contracts themselves (:class:`app.contracts.state.StatePublic`,
-:data:`model.fusion.FORCE_MESSAGE_SCHEMA`), generated, never written by hand.
+:data:`model.fusion.FORCE_MESSAGE_SCHEMA`, the teleoperation messages of
+:mod:`app.contracts.teleop`), generated, never written by hand.
 """
 
 from __future__ import annotations
@@ -12,13 +13,16 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
+from pydantic import TypeAdapter
+
 from app.contracts.state import StatePublic
+from app.contracts.teleop import ClientMessage, ServerMessage
 from app.version import package_version
 from model.fusion import FORCE_MESSAGE_SCHEMA
 
 router = APIRouter(include_in_schema=False)
 
-WEBSOCKETS = ("/api/state/ws", "/api/force/ws", "/viser/")
+WEBSOCKETS = ("/api/state/ws", "/api/force/ws", "/api/teleop", "/viser/")
 """The WebSocket addresses the document describes (a test checks it against the app's routes)."""
 
 
@@ -52,6 +56,8 @@ def asyncapi_document(host: str, *, auth_required: bool) -> dict[str, Any]:
     force.pop("$schema", None)
     force.pop("$id", None)
     schemas["ForceMessage"] = force
+    schemas["TeleopClientMessage"] = _with_components(TypeAdapter(ClientMessage).json_schema(), schemas)
+    schemas["TeleopServerMessage"] = _with_components(TypeAdapter(ServerMessage).json_schema(), schemas)
     rate = {"type": "number", "minimum": 1, "maximum": 100}
     state_query = dict([_query("rate_hz", "messages per second (default 30)", rate),
                         _query("on_change", "only new states, and one a second as a heartbeat (default false)",
@@ -92,6 +98,19 @@ def asyncapi_document(host: str, *, auth_required: bool) -> dict[str, Any]:
                                        "payload": {"$ref": "#/components/schemas/ForceMessage"}}},
                 "bindings": {"ws": {"method": "GET", "query": {"type": "object", "properties": force_query}}},
             },
+            "teleop": {
+                "address": "/api/teleop",
+                "title": "teleoperation",
+                "description": ("A haptic master takes control (one holder at a time, explicitly), streams its handle "
+                                "(position, deadman, clutch) and gets the force to render every control period; "
+                                "the others watch (docs/teleop.md). It commands the robot: the page's own origin "
+                                "only, and the token even to watch when the server has one."),
+                "messages": {
+                    "fromClient": {"name": "fromClient", "title": "hello, mapping, take, release, sample",
+                                   "payload": {"$ref": "#/components/schemas/TeleopClientMessage"}},
+                    "fromServer": {"name": "fromServer", "title": "status, force, stats, error",
+                                   "payload": {"$ref": "#/components/schemas/TeleopServerMessage"}}},
+            },
             "view": {
                 "address": "/viser/",
                 "title": "the 3-D view",
@@ -109,6 +128,12 @@ def asyncapi_document(host: str, *, auth_required: bool) -> dict[str, Any]:
             "sendForce": {"action": "send", "channel": {"$ref": "#/channels/force"},
                           "summary": "the server sends a force message per servo reading",
                           "messages": [{"$ref": "#/channels/force/messages/force"}]},
+            "receiveTeleop": {"action": "receive", "channel": {"$ref": "#/channels/teleop"},
+                              "summary": "a master's messages: who it is, its mapping, take, release, samples",
+                              "messages": [{"$ref": "#/channels/teleop/messages/fromClient"}]},
+            "sendTeleop": {"action": "send", "channel": {"$ref": "#/channels/teleop"},
+                           "summary": "status on each change of control, a force message every control period, stats",
+                           "messages": [{"$ref": "#/channels/teleop/messages/fromServer"}]},
             "exchangeView": {"action": "send", "channel": {"$ref": "#/channels/view"},
                              "summary": "the 3-D view's scene updates",
                              "messages": [{"$ref": "#/channels/view/messages/viser"}]},
