@@ -305,14 +305,21 @@ def refine_force(
                              light_map={ci: m.tolist() for ci, m in light_maps.items()})
 
 
+LIGHT_SAMPLE = 6000
+"""Pixels per camera the light map is fitted on (:func:`_map_light`)."""
+
+
 def _map_light(observed: np.ndarray, warped_ref: np.ndarray, basis: np.ndarray, huber_sigmas: float,
                maps: dict, ci: int) -> np.ndarray:
     """The observed intensities mapped back to the reference's light: the robust (Huber, two
     passes) least-squares ``observed ~ (1 + a(x)) warped_ref + b(x)``, a and b linear in the
     ``basis`` (1, x, y); ``maps[ci]`` keeps the six numbers. A map that would take a gain
     below 0.2 is not used (no light makes the images that dark)."""
-    A = np.concatenate([warped_ref[:, None] * basis, basis], axis=1)
-    r0 = observed - warped_ref
+    # six numbers from a sample of the band's pixels (every k-th of 36k: a light map is smooth,
+    # and 6000 pixels fix it to a hundredth of a DN; the whole band cost 4 ms a camera and step)
+    k = max(1, observed.size // LIGHT_SAMPLE)
+    A = np.concatenate([warped_ref[::k, None] * basis[::k], basis[::k]], axis=1)
+    r0 = observed[::k] - warped_ref[::k]
     w = np.ones_like(r0)
     coef = np.zeros(6)
     for _ in range(2):
