@@ -143,9 +143,13 @@ def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: floa
     ny = np.where(flat, 0.0, ny)
     norm = np.sqrt(nx * nx + ny * ny)
     d = 1.5 * max(1.0, rod_px) + 0.5
-    px = np.column_stack([xs, ys]).astype(np.float64)
-    step = d * np.column_stack([nx / norm, ny / norm])
-    side = np.maximum(sample_bilinear(blurred, px + step), sample_bilinear(blurred, px - step))
+    # both sides at the nearest pixel (a rod and a half away, a pixel either way does not
+    # change the test; bilinear samples of the 10k candidates cost a third of the mask)
+    h, w = blurred.shape
+    sx = np.rint(d * nx / norm).astype(np.int64)
+    sy = np.rint(d * ny / norm).astype(np.int64)
+    side = np.maximum(blurred[np.clip(ys + sy, 0, h - 1), np.clip(xs + sx, 0, w - 1)],
+                      blurred[np.clip(ys - sy, 0, h - 1), np.clip(xs - sx, 0, w - 1)])
     centre = blurred[ys, xs]
     ridge = centre - side
     # a rod's sides are dark a rod width and a half away; a cable or a finger's rim is still bright there
@@ -208,9 +212,10 @@ def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coa
     dt = dt.astype(np.float32) * COARSE
     gx = cv2.Sobel(dt, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / (8.0 * COARSE))
     gy = cv2.Sobel(dt, cv2.CV_32F, 0, 1, ksize=3, scale=1.0 / (8.0 * COARSE))
-    ys, xs = np.nonzero(thin)
-    stride = max(1, len(xs) // 600)
-    pix = np.column_stack([xs[::stride], ys[::stride]]).astype(np.float64)
+    found = cv2.findNonZero(thin)  # (K, 1, 2) x, y in row order, as np.nonzero's, 3x faster
+    found = found.reshape(-1, 2) if found is not None else np.zeros((0, 2), np.int32)
+    stride = max(1, len(found) // 600)
+    pix = found[::stride].astype(np.float64)
     pix = COARSE * (pix + 0.5) - 0.5  # coarse pixel centre in full-resolution coordinates
     return View(camera=camera, grey=grey, background=background, noise=noise, threshold=threshold,
                 coarse_mask=thin, coarse_dt=dt, coarse_dt_grad=np.stack([gx, gy]), coarse=COARSE,
