@@ -217,14 +217,14 @@ class Master:
     def sample(self, x: np.ndarray, enable: bool = True, clutch: bool = False, *, t: float | None = None) -> None:
         """Send the handle at ``x`` [m]; ``t``: the instant of the device's loop it belongs to
         (default now). The observer and controller step over the time since the previous one."""
-        from model.teleop import passivity_step
+        from model.teleop import held_work, passivity_step
 
         t_sent = time.monotonic()
         t = t_sent if t is None else float(t)
         x = np.asarray(x, dtype=float)
         dx = np.zeros(3) if self._x_prev is None else x - self._x_prev
         dt = 0.0 if self._t_prev is None else t - self._t_prev
-        work = float(self.rendered @ dx)
+        work = held_work(self.rendered, dx)  # the force held since the last sample: the one energy
         self.rendered, self.po = passivity_step(self.po, self.po_options, force_applied=self.rendered, displacement=dx,
                                                 dt=dt, force=self.force, enabled=self.passivity)
         self.rendered_log.append((t, self.rendered.copy()))

@@ -29,7 +29,7 @@ import time
 
 SILENT_S = 0.1  # no force message for this long: fade the force out (the link is gone)
 FADE_S = 0.2
-ALPHA_MAX = 100.0  # N s/m, damping always allowed; beyond it only as much as cancels the force's push
+ALPHA_MAX = 100.0  # N s/m, the largest damping: below your device's handle mass / period (0.15 kg at 1 kHz: 150)
 MIN_SPEED = 1e-4  # m/s
 
 
@@ -42,26 +42,31 @@ def render(force: list[float]) -> None:
     """Send ``force`` [N] to the device's motors (here: nothing)."""
 
 
+def held_work(force: list[float], dx: list[float]) -> float:
+    """The work [J] of a force held over one period while the handle moved by dx: F . dx (the
+    channel's one energy, model.teleop.held_work; the server sums what you report)."""
+    return sum(f * d for f, d in zip(force, dx))
+
+
 class Passivity:
-    """Hannaford & Ryu's one-port observer and series damper, one step per sample."""
+    """Hannaford & Ryu's one-port observer and series damper on the held force's work, one step
+    per sample (model.teleop.passivity_step)."""
 
     def __init__(self) -> None:
         self.energy = 0.0  # J the operator put into the channel
         self.minimum = 0.0
 
     def step(self, applied: list[float], dx: list[float], dt: float, desired: list[float]) -> list[float]:
-        self.energy -= sum(f * d for f, d in zip(applied, dx))  # the work the last force did on the handle
+        self.energy -= held_work(applied, dx)  # the work the force held over the last period did on the handle
         self.minimum = min(self.minimum, self.energy)
-        if dt <= 0:
+        d2 = sum(c * c for c in dx)
+        if dt <= 0 or d2 <= (MIN_SPEED * dt) ** 2:
             return list(desired)
-        v = [d / dt for d in dx]
-        speed2 = sum(c * c for c in v)
-        predicted = self.energy - sum(f * c for f, c in zip(desired, v)) * dt
-        if predicted >= 0 or speed2 <= MIN_SPEED ** 2:
+        predicted = self.energy - held_work(desired, dx)  # after the next period if it moves as the last
+        if predicted >= 0:
             return list(desired)
-        bound = max(ALPHA_MAX, math.sqrt(sum(f * f for f in desired) / speed2))  # |alpha v| <= max(ALPHA_MAX |v|, |F|)
-        alpha = min(bound, -predicted / (dt * speed2))
-        return [f - alpha * c for f, c in zip(desired, v)]
+        alpha = min(ALPHA_MAX, -predicted * dt / d2)  # the damper's held work over dx: the deficit
+        return [f - alpha * d / dt for f, d in zip(desired, dx)]
 
 
 def _pct(xs: list[float], p: float) -> float:
@@ -141,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                 x = handle_position(now - t0, args.amplitude_mm * 1e-3)
                 dt = 0.0 if t_prev is None else now - t_prev
                 dx = [0.0, 0.0, 0.0] if x_prev is None else [a - b for a, b in zip(x, x_prev)]
-                work = sum(f * d for f, d in zip(applied, dx))
+                work = held_work(applied, dx)
                 # the link's side of the rule: a silent server fades the force out here
                 gain = max(0.0, gain - dt / FADE_S) if now - last_force_at[0] > SILENT_S else min(1.0, gain + dt / FADE_S)
                 applied = po.step(applied, dx, dt, [gain * f for f in desired])

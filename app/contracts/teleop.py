@@ -166,13 +166,13 @@ class InformationPublic(Public):
 class PassivityPublic(Public):
     energy_j: float
     """The observer's energy: what the operator put into the channel since taking control [J]
-    (>= 0: passive); from the work the master reports."""
+    (>= 0: passive); the sum of the work the master reports (``model.teleop.held_work``)."""
     minimum_j: float
     """Its lowest value so far [J]."""
     generated_j: float
-    """Energy the channel produced over the last half second [J]."""
+    """Energy the channel produced over the last half second [J] (how far the energy fell)."""
     active: bool
-    """``generated_j`` exceeds the threshold: the channel is active now."""
+    """``energy_j`` is below ``-threshold_j``: the channel has produced more than it was given."""
     guard: float
     """The server guard's gain on the force (it fades out while the channel is active)."""
     threshold_j: float

@@ -35,7 +35,7 @@ from app.contracts.teleop import (
     TeleopStatus,
 )
 from model.errors import InvalidRequest
-from model.teleop import PassivityOptions, TeleopMapping, workspace_corners
+from model.teleop import PassivityOptions, TeleopMapping, held_work, workspace_corners
 
 from .hub import Hub
 from .motion import MotionService, Refused
@@ -126,8 +126,10 @@ class Session:
     """The last sample held the deadman without the clutch (for the engagement edge)."""
     last_open_try: float = 0.0
     work_total: float = 0.0
-    """Work the handle's rendered force has done on the handle since the session began [J]: the
-    master's reports (``work_j``), else the last force sent times the handle's motion."""
+    """Work the handle's rendered force has done on the handle since the session began [J]
+    (:func:`model.teleop.held_work` summed): the master's reports (``work_j``), else the last
+    force sent held over the handle's motion between two samples (an estimate: the server does
+    not know when the master rendered it)."""
     work_reported: bool = False
     """The latest sample reported its work."""
     force_sent: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -210,7 +212,7 @@ class TeleopService:
         if msg.work_j is not None:
             session.work_total += msg.work_j
         elif prev is not None:
-            session.work_total += float(session.force_sent @ (x - prev.x))
+            session.work_total += held_work(session.force_sent, x - prev.x)  # as if held since the last sample
         session.work_reported = msg.work_j is not None
         session.latest = Sample(msg.seq, msg.t, x, msg.enable, msg.clutch, t_recv)
         commanding = msg.enable and not msg.clutch

@@ -32,6 +32,7 @@ from model.teleop import (
     PassivityOptions,
     PassivityState,
     TeleopMapping,
+    active as channel_active,
     fade,
     force_to_master,
     generated,
@@ -247,7 +248,7 @@ class TeleopController:
         while recent and recent[0][0] < t - self.options.window_s:
             recent.popleft()
         produced = generated((e for _, e in recent), self._po.energy)
-        active = sm.passivity and produced > self.options.threshold
+        active = sm.passivity and channel_active(self._po.energy, self.options)  # the target's own rule
         self._guard = fade(self._guard, dt, on=not active)
         informative, why = bool(msg.information.force), msg.information.reason  # the force stream's one rule
         F_m, C_m, _ = force_to_master(sm.mapping, msg.fused.force, msg.fused.covariance)

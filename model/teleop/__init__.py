@@ -3,8 +3,9 @@
 :class:`TeleopMapping` and its functions (:mod:`.mapping`) turn a master's handle positions
 into sphere targets and the sphere's force into the force the handle renders;
 :func:`passivity_step` (:mod:`.passivity`) is Hannaford & Ryu's time-domain passivity
-observer and controller on that force, run by a master at its own rate; :func:`observe` and
-:func:`generated` are the server's observer of the same energy; :func:`fade` ramps the force
+observer and controller on that force, run by a master at its own rate, on the one energy
+:func:`held_work` (the work of the force held over the master's period); :func:`observe`,
+:func:`active` and :func:`generated` are the server's observer and guard of the same energy; :func:`fade` ramps the force
 in and out.
 """
 
@@ -18,6 +19,8 @@ from .mapping import target_of as target_of
 from .mapping import toward as toward
 from .mapping import workspace_corners as workspace_corners
 from .passivity import PassivityOptions as PassivityOptions
+from .passivity import active as active
+from .passivity import held_work as held_work
 from .passivity import generated as generated
 from .passivity import observe as observe
 from .passivity import PassivityState as PassivityState

@@ -1,25 +1,39 @@
-"""Time-domain passivity of the force channel (pure): Hannaford & Ryu's observer and controller.
+"""Time-domain passivity of the force channel (pure): the observer and controller, one energy.
 
 B. Hannaford and J.-H. Ryu, "Time-domain passivity control of haptic interfaces", IEEE Trans.
 Robotics and Automation 18(1), 2002: a *passivity observer* (PO) sums the energy that flows
-into a network at a port, ``E(n) = sum_k f(k) v(k) dT``; the network is passive while it never
-goes negative. When it would, a *passivity controller* (PC), a variable damper ``alpha(n) =
--E(n) / (dT v(n)^2)``, dissipates exactly the energy the network produced. For a port of
-impedance causality (velocity in, force out: a haptic handle rendering a force while it moves)
-the damper is in series with the force: ``f_out = f - alpha v``. Its force ``alpha |v|`` is
-bounded by ``max(alpha_max |v|, |f|)``: the damper may cancel the desired force's push, never
-push by itself.
+into a network at a port; the network is passive while it never goes negative. When it would,
+a *passivity controller* (PC), a variable damper in series with the force (a port of impedance
+causality: velocity in, force out), dissipates exactly the energy the network produced.
+
+**The energy (one definition, :func:`held_work`).** A haptic device holds the force it was
+given over its whole period (a zero-order hold) while the handle moves: the work that force
+does on the handle over one period is ``F(n-1) . (x(n) - x(n-1))``, exactly, with the positions
+the device reports, whatever the motion within the period (J.-H. Ryu, Y. S. Kim and B.
+Hannaford, "Sampled- and continuous-time passivity and stability of virtual environments",
+IEEE Trans. Robotics 20(4), 2004, on why the same-sample sum ``f(n) v(n) dT`` of the 2002
+paper is not the physical energy of a held force). The observer sums it, ``E -= held_work``;
+the master computes it, the server sums the master's reports, the benchmark checks the same.
+
+**The controller.** After observing ``E(n)``, the force for the next period is chosen: the
+desired force ``f``, minus a damper ``alpha v`` when the next held step would take ``E`` below
+zero, the next step predicted as the last one (``d = x(n) - x(n-1)``):
+``alpha = -(E(n) - f . d) dT / |d|^2``: the damper's held work over ``d`` is exactly the
+deficit. ``alpha`` is at most ``alpha_max``, the device's one-step bound (below ``m / dT`` for
+a handle of mass ``m``): a larger damper reverses the handle within one period, the next step
+is then opposite to the predicted one and the held damper force does work *on the operator*:
+the controller would produce the energy it should dissipate (a handle chattering at the
+device's rate; ``tests/model/test_teleop.py``). What the prediction misses shows in the next
+``E(n+1)`` and is dissipated in the step after.
 
 The port is the master's handle; the network behind it is everything from the master's link to
-the robot's environment, delays included. The controller must act where the handle's velocity
-is known without delay: in the master's own loop (1 kHz), :func:`passivity_step` each step. A
-damper driven by a velocity that arrives a round trip late is itself active (it destabilises the
-contact it should calm), so the server does not damp: it observes the same energy from the work
-the master reports (:func:`observe`), and when the channel keeps producing energy (the master
-does not damp, or not enough) it fades the force out (:func:`generated`).
+the robot's environment, delays included. The controller must act where the handle's motion is
+known without delay: in the master's own loop (1 kHz), :func:`passivity_step` each step. A
+damper driven by a velocity that arrives a round trip late is itself active, so the server does
+not damp: it observes the same energy from the work the master reports (:func:`observe`), and
+guards the channel when the energy falls below ``-threshold`` (a master that does not damp).
 
-Energy sign: ``E`` is what the operator has put into the channel [J]; the work the handle's
-rendered force ``F`` does on the handle over a motion ``dx`` is ``F . dx``, so ``E -= F . dx``.
+Energy sign: ``E`` is what the operator has put into the channel [J].
 """
 
 from __future__ import annotations
@@ -41,11 +55,11 @@ class PassivityOptions:
     """Energy the channel may produce before it counts as active [J]: a master's damper falls
     behind by a fraction of this when the handle hits a contact (1 N over 1 mm is 1 mJ)."""
     alpha_max: float = 100.0
-    """Damping the controller may always add [N s/m] (at 1 kHz a 0.15 kg handle stays well
-    inside the explicit damper's stability bound, 2 m / dT = 300 N s/m). Beyond it, only as much
-    as cancels the desired force's own push along the handle's motion (the damper's force then
-    is at most the force's: no push of its own), so a slow handle against a large force stays
-    passive too (a fixed cap lets the energy fall by up to ``|F|^2 / (4 alpha_max)`` a second)."""
+    """The controller's largest damping [N s/m]: below the device's ``m / dT`` (a 0.15 kg handle
+    at 1 kHz: 150 N s/m), beyond which a damper reverses the handle within one held period and
+    produces energy instead of dissipating it. A contact needs about ``K (dT_link / 2 + delay)``
+    of damping to stay passive (K the contact's stiffness at the handle): stiffer or later
+    contacts are beyond the controller and the server's guard fades them out."""
     min_speed: float = 1e-4
     """Below this handle speed no damping is added [m/s] (the damper needs motion to act on)."""
     window_s: float = 0.5
@@ -77,9 +91,17 @@ class PassivityState:
         return self.alpha > 0.0
 
 
+def held_work(force_held: np.ndarray, displacement: np.ndarray) -> float:
+    """The work [J] a force ``force_held`` [N], held over one of the master's periods, does on
+    the handle that moved by ``displacement`` [m] (the positions it reported at the period's two
+    ends): ``F . dx``. The channel's one energy: the observer, the controller, the server and
+    the benchmark all count this."""
+    return float(np.asarray(force_held, dtype=float) @ np.asarray(displacement, dtype=float))
+
+
 def observe(state: PassivityState, work: float) -> PassivityState:
     """The observer alone: ``work`` [J] done by the rendered force on the handle since the last
-    call (``F . dx``, summed at the master's rate) leaves the operator's energy."""
+    call (:func:`held_work`, summed at the master's rate) leaves the operator's energy."""
     energy = state.energy - float(work)
     return PassivityState(energy, state.alpha, state.dissipated, min(state.minimum, energy))
 
@@ -87,24 +109,30 @@ def observe(state: PassivityState, work: float) -> PassivityState:
 def passivity_step(state: PassivityState, options: PassivityOptions, *, force_applied: np.ndarray,
                    displacement: np.ndarray, dt: float, force: np.ndarray,
                    enabled: bool = True) -> tuple[np.ndarray, PassivityState]:
-    """One step of a master's loop: observe the last step (``force_applied`` [N] while the
-    handle moved by ``displacement`` [m] in ``dt`` [s]), then the force to render for this step
-    from the desired ``force`` [N], with the series damper added when the energy would go
-    negative at the handle's present velocity (``enabled`` False: the observer alone)."""
-    observed = observe(state, float(np.asarray(force_applied, dtype=float) @ np.asarray(displacement, dtype=float)))
+    """One step of a master's loop: observe the last period (``force_applied`` [N] held while
+    the handle moved by ``displacement`` [m] in ``dt`` [s]: :func:`held_work`), then the force
+    to hold over the next period from the desired ``force`` [N], with the series damper added
+    when the next held step, predicted as the last, would take the energy below zero
+    (``enabled`` False: the observer alone)."""
+    d = np.asarray(displacement, dtype=float)
+    observed = observe(state, held_work(force_applied, d))
     f = np.asarray(force, dtype=float)
     alpha, dissipated = 0.0, observed.dissipated
     out = f.copy()
     if enabled and dt > 0.0:
-        v = np.asarray(displacement, dtype=float) / dt
-        speed2 = float(v @ v)
-        predicted = observed.energy - float(f @ v) * dt  # after this step if the handle keeps its velocity
-        if predicted < 0.0 and speed2 > options.min_speed ** 2:
-            bound = max(options.alpha_max, float(np.linalg.norm(f)) / math.sqrt(speed2))
-            alpha = min(bound, -predicted / (dt * speed2))
-            out = f - alpha * v
-            dissipated += alpha * speed2 * dt
+        d2 = float(d @ d)
+        predicted = observed.energy - held_work(f, d)  # after the next period if it moves as the last
+        if predicted < 0.0 and d2 > (options.min_speed * dt) ** 2:
+            alpha = min(options.alpha_max, -predicted * dt / d2)  # held work of -alpha d/dt over d: the deficit
+            out = f - alpha * d / dt
+            dissipated += alpha * d2 / dt
     return out, PassivityState(observed.energy, alpha, dissipated, observed.minimum)
+
+
+def active(energy: float, options: PassivityOptions) -> bool:
+    """The channel has produced more than it was given, beyond the threshold: the server's guard
+    fades the force out (the issue's target: the observer's energy never below ``-threshold``)."""
+    return float(energy) < -options.threshold
 
 
 def generated(recent: Iterable[float], energy: float) -> float:

@@ -1,5 +1,6 @@
 """Teleoperation's pure core: the mapping and its clutch, the force back, the fade, and the
-passivity observer and controller on a delayed contact (deterministic simulations)."""
+passivity observer and controller on a delayed contact (deterministic simulations, and random
+operator motions through hypothesis)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from model.errors import InvalidRequest
@@ -17,7 +20,9 @@ from model.teleop import (
     TeleopMapping,
     fade,
     force_to_master,
+    active,
     generated,
+    held_work,
     observe,
     offset_for,
     passivity_step,
@@ -133,27 +138,33 @@ def test_the_controller_damps_exactly_the_deficit_and_no_more():
     assert s.alpha == 0.0 and np.array_equal(out, f)  # the observer alone
 
 
-def test_a_slow_handle_against_a_large_force_stays_passive_and_the_damper_never_pushes():
+def test_the_energy_is_the_work_of_the_force_held_over_the_period():
+    # a force held over a period does F . dx on the handle whatever the motion inside the period
+    assert held_work(np.array([1.0, -2.0, 0.5]), np.array([1e-3, 1e-3, 2e-3])) == pytest.approx(0.0)
+    assert held_work([0.0, 0.0, 2.0], [0.0, 0.0, -1e-3]) == pytest.approx(-2e-3)
+    # the same-sample sum of Hannaford & Ryu 2002 (f(n) v(n) dT) is not it when the force steps:
+    # a force switched on at the sample the handle arrives counts the whole step, the held one none
+    f, x = np.array([[0.0], [1.0]]), np.array([[0.0], [1e-3]])
+    same_sample = float(f[1] @ (x[1] - x[0]))
+    held = held_work(f[0], x[1] - x[0])
+    assert same_sample == pytest.approx(1e-3) and held == 0.0
     opts = PassivityOptions()
-    dt, v = 0.001, np.array([0.002, 0.0, 0.0])  # 2 mm/s: alpha_max alone would damp 0.2 N of the 3 N
-    f = np.array([3.0, 0.0, 0.0])
-    out, s = passivity_step(PassivityState(energy=0.0), opts, force_applied=np.zeros(3), displacement=v * dt,
-                            dt=dt, force=f)
-    assert s.alpha > opts.alpha_max
-    assert s.energy - float(out @ v) * dt == pytest.approx(0.0, abs=1e-15)  # still passive
-    assert np.linalg.norm(f - out) <= np.linalg.norm(f) + 1e-12  # the damper cancels the push, adds none
-    out, s = passivity_step(PassivityState(energy=-1.0), opts, force_applied=np.zeros(3), displacement=v * dt,
-                            dt=dt, force=f)  # a deficit from before: bounded by the force all the same
-    assert np.linalg.norm(f - out) == pytest.approx(np.linalg.norm(f))
+    assert not active(-opts.threshold, opts) and active(-opts.threshold - 1e-9, opts)
 
 
-def _delayed_contact(passivity: bool, *, wall: float = 660.0, delay_periods: int = 2, seconds: float = 3.0):
-    """A hand (400 N/m, 4 N s/m, 0.15 kg) pushes a handle 8 mm towards a wall 3 mm away over
-    1.5 s; the wall's force is computed at 100 Hz from a position a period late and reaches the
-    handle another period late (a 100 Hz link with 20 ms round trip); the master runs the
-    observer and controller at 1 kHz. Returns the handle's positions and the final state."""
-    m, k_hand, b_hand, dt, period = 0.15, 400.0, 4.0, 0.001, 0.01
-    opts = PassivityOptions()
+def _delayed_contact(passivity: bool, *, wall: float = 660.0, delay_periods: int = 2, seconds: float = 3.0,
+                     plan=None, options: PassivityOptions | None = None, k_hand: float = 400.0):
+    """A hand (``k_hand`` N/m, 4 N s/m, 0.15 kg) moves a handle along its ``plan`` (default:
+    8 mm towards a wall 3 mm away over 1.5 s, then held); the wall's force is computed at 100 Hz
+    from a position ``delay_periods // 2`` periods late and reaches the handle the rest of the
+    delay later (a 100 Hz link); the master runs the observer and controller at 1 kHz, the force
+    held over each of its 1 ms periods (the hand's physics sees the held force, the observer
+    counts its held work). Returns the handle's positions and the final state."""
+    m, b_hand, dt, period = 0.15, 4.0, 0.001, 0.01
+    opts = options or PassivityOptions()
+    if plan is None:
+        def plan(t: float) -> float:
+            return 0.008 * (0.5 - 0.5 * math.cos(math.pi * min(1.0, t / 1.5)))
     x = v = 0.0
     state, applied, desired, x_prev = PassivityState(), np.zeros(3), 0.0, 0.0
     up: list[tuple[float, float]] = []
@@ -162,7 +173,6 @@ def _delayed_contact(passivity: bool, *, wall: float = 660.0, delay_periods: int
     xs = []
     for k in range(int(seconds / dt)):
         t = k * dt
-        plan = 0.008 * (0.5 - 0.5 * math.cos(math.pi * min(1.0, t / 1.5)))
         up.append((t + (delay_periods // 2) * period, x))
         while up and up[0][0] <= t:
             seen = up.pop(0)[1]
@@ -173,9 +183,11 @@ def _delayed_contact(passivity: bool, *, wall: float = 660.0, delay_periods: int
         f, state = passivity_step(state, opts, force_applied=applied, displacement=np.array([x - x_prev, 0, 0]), dt=dt,
                                   force=np.array([desired, 0.0, 0.0]), enabled=passivity)
         applied, x_prev = f, x
-        v += (k_hand * (plan - x) - b_hand * v + f[0]) / m * dt
+        v += (k_hand * (plan(t) - x) - b_hand * v + f[0]) / m * dt
         x += v * dt
         xs.append(x)
+        if abs(x) > 1.0:  # ran away: the verdict is in
+            break
     return np.array(xs), state, opts
 
 
@@ -190,3 +202,31 @@ def test_a_delayed_stiff_wall_oscillates_without_the_controller_and_holds_with_i
     assert abs(xs_on[-1] - balance) < 0.1e-3
     assert s_on.minimum >= -opts.threshold  # the energy never fell below the threshold
     assert s_on.dissipated > 0.0
+
+
+def test_a_damper_beyond_the_devices_one_step_bound_produces_the_energy_it_should_dissipate():
+    # 2000 N s/m on a 0.15 kg handle at 1 kHz (m / dT = 150): the damper reverses the handle
+    # within a period, the held damper force then works on the operator, the energy falls
+    _, s_big, opts = _delayed_contact(True, wall=3000.0, seconds=4.0, options=PassivityOptions(alpha_max=2000.0))
+    assert s_big.minimum < -5 * opts.threshold
+    _, s_ok, opts = _delayed_contact(True, wall=3000.0, seconds=4.0)
+    assert s_ok.minimum >= -opts.threshold
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(depth=st.floats(0.004, 0.010), t_in=st.floats(1.0, 2.0), wobble=st.floats(0.0, 0.0005),
+       freq=st.floats(0.2, 2.0), wall=st.floats(200.0, 1000.0), delay_periods=st.integers(1, 3),
+       k_hand=st.floats(200.0, 800.0))
+def test_the_energy_never_falls_below_the_threshold_for_random_operator_motions(
+        depth, t_in, wobble, freq, wall, delay_periods, k_hand):
+    # the operator pushes into a delayed stiff wall (at most 1000 N/m, 30 ms) at up to 16 mm/s and
+    # holds there with a wobble; the damper (100 N s/m) keeps the held-force energy above the
+    # threshold. Beyond this (faster impacts, a pull-out of a contact whose stored energy the
+    # delay has spent) it cannot: docs/teleop.md, "Passivity"
+    def plan(t: float) -> float:
+        return depth * (0.5 - 0.5 * math.cos(math.pi * min(1.0, t / t_in))) + wobble * math.sin(2 * math.pi * freq * t)
+
+    xs, s_on, opts = _delayed_contact(True, wall=wall, delay_periods=delay_periods, seconds=3.5, plan=plan,
+                                      k_hand=k_hand)
+    assert s_on.minimum >= -opts.threshold
+    assert np.all(np.abs(xs) < 0.05)  # no runaway

@@ -178,16 +178,19 @@ def test_the_force_comes_back_scaled_in_the_masters_frame_with_its_band():
     assert np.allclose(out.force_n, [0.2, 0.0, -0.4]) and np.allclose(out.sd_n, [0.04, 0.02, 0.06])
 
 
-def test_the_server_guard_fades_the_force_while_the_channel_produces_energy():
+def test_the_server_guard_fades_the_force_once_the_energy_is_below_the_threshold():
     rig = Rig()
     load = ForceBand(np.array([0.3, 0.0, 0.0]), np.eye(3) * 1e-4)
     rig.hand([0.0, 0.0, 0.0])
     for _ in range(int(FADE_S / PERIOD) + 2):
         _, out = rig.period(load)
     assert out.passivity.guard == 1.0 and not out.passivity.active
-    for _ in range(10):  # the master reports that the force pushes its handle along: energy out
+    rig.session.work_total += 0.001  # exactly at the threshold: not yet active
+    rig.session.work_reported = True
+    _, out = rig.period(load)
+    assert not out.passivity.active and out.passivity.guard == 1.0
+    for _ in range(8):  # the master reports that the force pushes its handle along: energy out
         rig.session.work_total += 0.0005
-        rig.session.work_reported = True
         _, out = rig.period(load)
     assert out.passivity.active and out.passivity.energy_j == pytest.approx(-0.005)
     assert out.passivity.generated_j > out.passivity.threshold_j
