@@ -179,9 +179,12 @@ def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coa
     # coarse pixel centres map to full resolution as COARSE (u + 0.5) - 0.5 exactly, and
     # OpenCV's area resampling at an integer factor is ~3x faster than at a fractional one
     hc, wc = camera.height // COARSE, camera.width // COARSE
-    small_raw = cv2.resize(grey[: hc * COARSE, : wc * COARSE], (wc, hc), interpolation=cv2.INTER_AREA)
-    small = small_raw.astype(np.float32)
-    sub = small[::2, ::2]
+    if coarse:
+        small_raw = cv2.resize(grey[: hc * COARSE, : wc * COARSE], (wc, hc), interpolation=cv2.INTER_AREA)
+        small = small_raw.astype(np.float32)
+        sub = small[::2, ::2]
+    else:  # the levels alone (a tared force needs no coarse image): as many pixels, no resampling (8 ms)
+        sub = np.asarray(grey[COARSE // 2: hc * COARSE: 2 * COARSE, COARSE // 2: wc * COARSE: 2 * COARSE], np.float32)
     background, peak = (float(v) for v in np.percentile(sub, [50.0, 99.9]))
     rows = np.asarray(grey[::32, ::2], dtype=np.float32)  # background noise from neighbour differences
     d = np.diff(rows, axis=1)

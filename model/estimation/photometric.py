@@ -238,8 +238,11 @@ def refine_force(
                 _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
                            band.origin, raw[ci], e, Jc)
                 observed[ci] = _map_light(raw[ci], raw[ci] - e, lbasis[ci], huber_sigmas, light_maps, ci)
-            _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
-                       band.origin, observed[ci], e, Jc)
+                # the Jacobian is the reference's alone: only the residual changes with the map
+                e += observed[ci] - raw[ci]
+            else:
+                _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
+                           band.origin, observed[ci], e, Jc)
             es.append(e)
             Js.append(Jc)
         dD_fixed = True
