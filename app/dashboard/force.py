@@ -89,7 +89,8 @@ class ForceStream:
         try:
             msg = self._publisher.update(reading.timestamp, reading.q, reading.velocity, reading.current,
                                          reading.temperature,
-                                         wall_time=time.time() - (time.monotonic() - reading.timestamp))
+                                         wall_time=time.time() - (time.monotonic() - reading.timestamp),
+                                         profile_acceleration=reading.profile_acceleration)
         except Exception as exc:  # noqa: BLE001 - the force stream must not stop the control loop
             if str(exc) != self._failing:
                 log.exception("force stream")

@@ -30,6 +30,11 @@ class ServoReading:
     stopped: bool
     """The servo layer has latched a stop (alert, overload, comm failures, emergency stop)."""
     stop_reason: str
+    profile_acceleration: float | None = None
+    """The servos' Profile Acceleration at this reading [rad/s^2] (the goals' or the stream's):
+    the motion service re-plans their goal every period, so the shaft's acceleration at a
+    reading is known only within it (the force stream's inverse servo model uses it). None:
+    unknown (a replay)."""
 
 
 @runtime_checkable

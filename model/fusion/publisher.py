@@ -82,9 +82,15 @@ class ForcePublisher:
                 return new
         return eq
 
-    def update(self, time: float, q, velocity, current, temperature, *, wall_time: float | None = None) -> ForceMessage:
+    def update(self, time: float, q, velocity, current, temperature, *, wall_time: float | None = None,
+               profile_acceleration: float | None = None) -> ForceMessage:
         """One servo reading: joints [rad], speeds [rad/s], currents [A] (sense of growing q, as
-        ``hardware.JointState``), temperatures [degC], its time [s] (monotonic)."""
+        ``hardware.JointState``), temperatures [degC], its time [s] (monotonic).
+
+        ``profile_acceleration`` [rad/s^2]: the servos' Profile Acceleration when their goal is
+        re-planned every period (a stream of setpoints, as the dashboard's motion service and a
+        teleoperation master send): the inertia term is then unknown within it
+        (:func:`~model.servo.inverse.shaft_torques`). None: one goal followed to its end."""
         q = np.clip(np.asarray(q, dtype=float).reshape(3), self.config.joint_min, self.config.joint_max)
         eq = self._equilibrium(q)
         if eq is None:  # the model has no equilibrium here: report what the filter has
@@ -96,7 +102,8 @@ class ForcePublisher:
         else:  # same slopes, this equilibrium's torques
             m = TorqueForceMap(np.array(eq.q), np.array(eq.force), np.array(eq.servo_torques), m.J)
         torques, self._memory = shaft_torques(self.calibration, self._memory, time=time, velocity=velocity,
-                                              current=current, temperature=temperature, load_torque=eq.servo_torques)
+                                              current=current, temperature=temperature, load_torque=eq.servo_torques,
+                                              profile_acceleration=profile_acceleration)
         cur = force_from_torques(m, torques)
         meas = CurrentsMeasurement(float(time), m.measurement(torques.torque), m.J, torques.white_var,
                                    torques.friction_var, torques.bias_var, torques.moving, torques.reset,

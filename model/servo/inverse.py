@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import InvalidRequest
 from .calibration import ServoCalibration
 from .params import CURRENT_LSB, VELOCITY_LSB
 
@@ -97,13 +98,25 @@ class ShaftTorques:
 
 
 def shaft_torques(cal: ServoCalibration, memory: MotionMemory, *, time: float, velocity, current, temperature,
-                  load_torque) -> tuple[ShaftTorques, MotionMemory]:
+                  load_torque, profile_acceleration: float | None = None) -> tuple[ShaftTorques, MotionMemory]:
     """Load torques from one reading of the three servos, and the updated memory.
 
     ``velocity`` [rad/s], ``current`` [A] (both in the sense of growing q, as
     ``hardware.JointState``), ``temperature`` [degC], ``load_torque`` a guess of the load
     torques (3,) [N m] for the load-dependent friction (e.g. the model's at the present
     equilibrium).
+
+    ``profile_acceleration`` [rad/s^2]: the servos' Profile Acceleration while their goal is
+    re-planned at every reading (a stream of setpoints: the dashboard's motion, a teleoperation
+    master). Each new goal starts a profile that accelerates at up to this in bursts shorter
+    than the reading period, so the acceleration at the instant of a reading is anywhere in
+    +-``profile_acceleration`` whatever the readings' velocity difference says: the inertia
+    term's error then has the sd ``rotor_inertia * profile_acceleration``, in ``white_var``
+    (it changes from reading to reading) and in ``friction_var`` (along a steady motion it
+    keeps its sign: each goal's profile starts by accelerating) (at the stream's
+    20000 deg/s^2 about 1 N m, ten times the rods' torques: the currents of a streamed motion
+    carry no force information). None: the acceleration is the readings' (one goal followed to
+    its end, as in the calibration's sweeps).
     """
     v = np.asarray(velocity, dtype=float).reshape(3)
     i_meas = np.asarray(current, dtype=float).reshape(3)
@@ -142,6 +155,16 @@ def shaft_torques(cal: ServoCalibration, memory: MotionMemory, *, time: float, v
         dt = time - memory.time
         accel = (v - memory.velocity) / dt
         accel_var = 2.0 * VELOCITY_LSB**2 / 12.0 / dt**2 + (0.5 * accel) ** 2
+    burst = np.zeros(3)
+    if profile_acceleration is not None:
+        if not (np.isfinite(profile_acceleration) and profile_acceleration >= 0):
+            raise InvalidRequest(f"profile_acceleration: must be a finite number >= 0 rad/s^2, got {profile_acceleration!r}")
+        burst = np.where(turning, (inertia * float(profile_acceleration)) ** 2, 0.0)  # where in a burst the reading fell
+        # the burst's part of the friction residual comes with the turning and goes with it: the
+        # residual starts afresh whenever a moving servo starts or stops turning
+        was_turning = (np.zeros(3, bool) if memory.last_turning is None or memory.time is None
+                       else memory.last_turning == memory.time)
+        reset = reset | (moving & (turning != was_turning))
     sliding_f = (coulomb + (stiction - coulomb) * np.exp(-((v / vs) ** 2)) + mu * load + viscous * np.abs(v))
     kinetic = coulomb + mu * load
     band = stiction + mu * load + 2.0 * cal.vector("friction_sd")
@@ -152,6 +175,10 @@ def shaft_torques(cal: ServoCalibration, memory: MotionMemory, *, time: float, v
     bias = ((kt * cal.vector("current_offset_sd")) ** 2 + (cal.vector("torque_constant_sd_rel") * motor) ** 2
             + cal.vector("model_torque_sd") ** 2)
     friction = np.where(moving, cal.vector("friction_sd") ** 2, band**2 / 3.0 + comp**2)
+    # a burst's inertia torque: it changes from reading to reading (white) and keeps its sign
+    # along a steady streamed motion (each goal's profile starts by accelerating; the friction
+    # residual's prior, which restarts with the motion): both, so that averaging never hides it
+    white, friction = white + burst, friction + burst
     out = ShaftTorques(time=float(time), torque=torque, white_var=white, bias_var=bias, friction_var=friction, moving=moving,
                        direction=direction, reset=reset, acceleration=np.where(turning, accel, 0.0))
     return out, MotionMemory(direction, moving, v.copy(), float(time), rest, last)
