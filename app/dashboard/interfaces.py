@@ -33,8 +33,9 @@ class ServoReading:
     profile_acceleration: float | None = None
     """The servos' Profile Acceleration at this reading [rad/s^2] (the goals' or the stream's):
     the motion service re-plans their goal every period, so the shaft's acceleration at a
-    reading is known only within it (the force stream's inverse servo model uses it). None:
-    unknown (a replay)."""
+    reading is known only within it (the force stream's inverse servo model uses it). A replay
+    gives the stream's (the fastest); None: one goal followed to its end (the readings' own
+    acceleration is then trusted)."""
 
 
 @runtime_checkable

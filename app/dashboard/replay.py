@@ -23,11 +23,15 @@ from app.recording import reader as R
 from app.recording import topics as T
 from app.recording.messages import decode_image
 from hardware.errors import SafetyRefusal
+from hardware.safety import SafetyLimits
 from model.errors import InvalidRequest
 
 from .interfaces import ServoReading
 
 REPLAY_REFUSAL = "a replay cannot command a robot"
+REPLAY_PROFILE_ACCELERATION = SafetyLimits().stream_acceleration
+"""A recording does not say which profile its servos followed: the fastest the servo layer
+sets (the stream's), so that the replayed currents' inertia term is never trusted beyond it."""
 MAX_SPEED = 10.0
 
 
@@ -159,7 +163,7 @@ class ReplayRobot:
         r, k = self.replay, self.replay.servo_index()
         return ServoReading(q=r.q[k].copy(), velocity=r.velocity[k].copy(), current=r.current[k].copy(),
                             temperature=r.temperature[k].copy(), timestamp=time.monotonic(), stopped=False,
-                            stop_reason="")
+                            stop_reason="", profile_acceleration=REPLAY_PROFILE_ACCELERATION)
 
     def send_goal(self, q: np.ndarray) -> None:
         raise SafetyRefusal(REPLAY_REFUSAL)
