@@ -111,7 +111,9 @@ def shaft_torques(cal: ServoCalibration, memory: MotionMemory, *, time: float, v
     master). Each new goal starts a profile that accelerates at up to this in bursts shorter
     than the reading period, so the acceleration at the instant of a reading is anywhere in
     +-``profile_acceleration`` whatever the readings' velocity difference says: the inertia
-    term's error then has the sd ``rotor_inertia * profile_acceleration``, in ``white_var``
+    term's error of a moving servo (turning, or read still inside a motion: a short stop, the end
+    of a deceleration below one velocity count) then has the sd ``rotor_inertia *
+    profile_acceleration``, in ``white_var``
     (it changes from reading to reading) and in ``friction_var`` (along a steady motion it
     keeps its sign: each goal's profile starts by accelerating) (at the stream's
     20000 deg/s^2 about 1 N m, ten times the rods' torques: the currents of a streamed motion
@@ -159,7 +161,9 @@ def shaft_torques(cal: ServoCalibration, memory: MotionMemory, *, time: float, v
     if profile_acceleration is not None:
         if not (np.isfinite(profile_acceleration) and profile_acceleration >= 0):
             raise InvalidRequest(f"profile_acceleration: must be a finite number >= 0 rad/s^2, got {profile_acceleration!r}")
-        burst = np.where(turning, (inertia * float(profile_acceleration)) ** 2, 0.0)  # where in a burst the reading fell
+        # where in a burst the reading fell; a moving servo read still (a short stop, the last
+        # milliseconds of a deceleration below one velocity count) may be in one too
+        burst = np.where(moving, (inertia * float(profile_acceleration)) ** 2, 0.0)
         # the burst's part of the friction residual comes with the turning and goes with it: the
         # residual starts afresh whenever a moving servo starts or stops turning
         was_turning = (np.zeros(3, bool) if memory.last_turning is None or memory.time is None

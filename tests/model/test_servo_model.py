@@ -172,22 +172,30 @@ def test_params_validate_their_fields() -> None:
 def test_a_replanned_profile_leaves_the_inertia_term_unknown_within_its_acceleration() -> None:
     """Goals re-planned every period: the acceleration at a reading is anywhere within the
     Profile Acceleration, whatever the readings' velocities say; the inertia term's sd is then
-    ``rotor_inertia * a`` in both the white and the friction part, for turning servos only, and
-    the friction residual restarts when a moving servo starts or stops turning."""
+    ``rotor_inertia * a`` in both the white and the friction part, for moving servos only (a
+    servo read still inside a motion may be at the end of a deceleration), and the friction
+    residual restarts when a moving servo starts or stops turning."""
     cal = nominal_calibration()
     J = cal.vector("rotor_inertia")
     a = math.radians(1200.0)
-    v = np.array([0.3, 0.3, 0.0])  # two turning, the third in a short stop (still moving)
-    mem = MotionMemory(np.array([1, 1, 1]), np.ones(3, bool), np.array([0.3, 0.0, 0.3]), 0.0, np.full(3, np.nan),
-                       np.array([0.0, -1.0, 0.0]))  # servo 2 was not turning at the previous reading
-    kw = dict(time=0.01, velocity=v, current=np.full(3, 0.05), temperature=np.full(3, 30.0), load_torque=np.zeros(3))
-    known, _ = shaft_torques(cal, mem, **kw)
-    burst, _ = shaft_torques(cal, mem, profile_acceleration=a, **kw)
+    # servo 1 turns on, servo 2 starts turning (it was read still inside its motion), servo 3 rests
+    mem = MotionMemory(np.array([1, 1, 1]), np.array([True, True, False]), np.array([0.3, 0.0, 0.0]), 0.0,
+                       np.full(3, np.nan), np.array([0.0, -0.05, -1.0]))
+    kw = dict(time=0.01, velocity=np.array([0.3, 0.3, 0.0]), current=np.full(3, 0.05), temperature=np.full(3, 30.0),
+              load_torque=np.zeros(3))
+    known, mem_known = shaft_torques(cal, mem, **kw)
+    burst, mem_burst = shaft_torques(cal, mem, profile_acceleration=a, **kw)
     extra = np.array([1.0, 1.0, 0.0]) * (J * a) ** 2
     assert np.allclose(burst.white_var - known.white_var, extra, rtol=1e-12, atol=0)
     assert np.allclose(burst.friction_var - known.friction_var, extra, rtol=1e-12, atol=0)
     assert np.array_equal(burst.torque, known.torque)  # the estimate itself is the same
-    # servo 1 turns on (no restart), servo 2 starts turning, servo 3 stops turning: both restart
-    assert known.reset.tolist() == [False, False, False] and burst.reset.tolist() == [False, True, True]
+    assert known.reset.tolist() == [False, False, False] and burst.reset.tolist() == [False, True, False]
+    # the next reading: servo 1 read still (its motion goes on for REST_AFTER_S): burst, and a restart
+    kw2 = {**kw, "time": 0.02, "velocity": np.array([0.0, 0.3, 0.0])}
+    still_known, _ = shaft_torques(cal, mem_known, **kw2)
+    still, _ = shaft_torques(cal, mem_burst, profile_acceleration=a, **kw2)
+    assert still.moving.tolist() == [True, True, False]
+    assert np.allclose(still.white_var - still_known.white_var, extra, rtol=1e-12, atol=0)
+    assert not still_known.reset[0] and still.reset.tolist() == [True, False, False]
     with pytest.raises(InvalidRequest, match="profile_acceleration"):
         shaft_torques(cal, mem, profile_acceleration=-1.0, **kw)
