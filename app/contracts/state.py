@@ -156,7 +156,7 @@ class ForceInformationState(Public):
     """Whether the fused force measures the force (``model.fusion.force_verdict``)."""
 
     force: bool
-    """False where the fused band is wider than the force: show no number, show ``reason``."""
+    """False where the fused 2-sigma band is wider than the force: show no number, show ``reason``."""
     reason: str
 
 

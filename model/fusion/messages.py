@@ -20,7 +20,8 @@ fused; ``reason`` why not). ``sources``: what the fused estimate rests on since 
 message. Bands: ``sd_n`` (1 sd per component), or the full covariance.
 
 ``information`` is the verdict a display must follow (:func:`force_verdict`, the one rule):
-``force`` false where the fused band is wider than the force (its largest sd exceeds ``|F|``),
+``force`` false where the fused band is wider than the force (twice its largest sd, the drawn
+95 % band, reaches ``|F|``),
 the value then being no measurement of the force, with ``reason`` saying why (no vision
 estimate lately, currents that carry none: servos at rest inside their stiction band, or an
 uncalibrated servo model). ``servo_model`` says whether the servos' inverse model is
@@ -81,15 +82,25 @@ class ForceVerdict:
         return {"force": bool(self.force), "reason": self.reason}
 
 
+VERDICT_SDS = 2.0
+"""The band the verdict weighs, in sds: the 95 % band every display draws (``+- 2 sd_n``)."""
+
+
 def force_verdict(band: ForceBand, why: str = "") -> ForceVerdict:
-    """The one rule: a band measures the force only where its largest sd is below ``|F|``.
+    """The one rule: a band measures the force only where its 2-sigma half-width (the band the
+    page draws, :data:`VERDICT_SDS` times the largest sd) is below ``|F|``.
+
+    A 1-sd rule let an estimate that is noise claim a number: a zero force estimated with sd
+    ``s`` in each component has ``|F| > s`` about 80 % of the time (1.15 +- 1.09 N shown for
+    no force after a move, the currents' band honest but the number not backed); with the
+    drawn band, a number is shown only where its band does not reach zero.
 
     ``why``: what the estimate lacks (a missing source), added to the reason when it does not."""
     norm = float(np.linalg.norm(band.force))
-    sd = float(np.max(band.sd))
-    if np.isfinite(norm) and np.isfinite(sd) and sd < norm:
+    half = VERDICT_SDS * float(np.max(band.sd))
+    if np.isfinite(norm) and np.isfinite(half) and half < norm:
         return ForceVerdict(True, "")
-    reason = f"no force information: the band (1 sd {sd:.3f} N) is wider than the force ({norm:.3f} N)"
+    reason = f"no force information: the band (+-{half:.3f} N, 2 sd) is wider than the force ({norm:.3f} N)"
     return ForceVerdict(False, reason + (f"; {why}" if why else ""))
 
 
@@ -238,7 +249,7 @@ FORCE_MESSAGE_SCHEMA: dict[str, Any] = {
             "type": "object", "required": ["force", "reason"], "additionalProperties": False,
             "description": "the verdict a display follows: show fused as a force only where force is true",
             "properties": {"force": {"type": "boolean",
-                                     "description": "the fused band is narrower than the force (largest sd < |F|)"},
+                                     "description": "the fused 2-sigma band is narrower than the force (2 x largest sd < |F|)"},
                            "reason": {"type": "string", "description": "'no force information: ...' and why"}}},
         "servo_model": {
             "type": "object", "required": ["calibrated", "source"], "additionalProperties": False,

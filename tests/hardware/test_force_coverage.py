@@ -106,7 +106,7 @@ def test_the_uncalibrated_servo_model_is_said_and_its_currents_are_not_fused(seq
 def test_where_the_band_is_wider_than_the_force_the_message_says_no_force_information(sequence) -> None:
     seen = {True: 0, False: 0}
     for _, m, _ in sequence:
-        wide = float(np.max(m.fused.sd)) >= float(np.linalg.norm(m.fused.force))
+        wide = 2.0 * float(np.max(m.fused.sd)) >= float(np.linalg.norm(m.fused.force))
         assert m.information.force is (not wide)
         if wide:
             assert m.information.reason.startswith("no force information")

@@ -105,4 +105,6 @@ def test_the_band_covers_the_force_while_streamed_and_at_rest(messages) -> None:
     for name in ("home", "stream", "load"):
         rows = [(f, m) for p, f, m in messages if p == name]
         assert np.mean([_covered(f, m) for f, m in rows]) >= 0.95, name
-    assert not any(m.information.force for p, _, m in messages if p == "load")  # 0.1 N hides in the band
+    # the bug: 0.1 N hung after a streamed motion, no vision: no number is shown (the currents at
+    # rest see nothing; what the motion left is a band wider than such a force)
+    assert not any(m.information.force for p, _, m in messages if p in ("stream", "hold", "load"))
