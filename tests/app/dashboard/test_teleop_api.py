@@ -128,8 +128,11 @@ def test_a_master_moves_the_sphere_and_gets_the_force_of_each_period_back(app):
         assert last["q_rad"] != engaged["q_rad"]
         moved = wait_for(lambda: (d := present_deg(app)) != start and d, 5, what="the robot to move")
         assert abs(moved[0] - start[0]) > 0.5  # about a degree of q1 for 2 mm along x
-        stats = _until(ws, lambda m: m["type"] == "stats")
-        assert stats["samples_received"] >= 70 and stats["samples_lost"] == 0 and stats["samples_used"] > 5
+        # every sample the hand sent is counted (the stats come once a second: the first after the
+        # last sample arrived), none lost
+        sent = hand.seq
+        stats = _until(ws, lambda m: m["type"] == "stats" and m["samples_received"] >= sent)
+        assert stats["samples_received"] == sent and stats["samples_lost"] == 0 and stats["samples_used"] > 5
         ws.send_text(json.dumps({"type": "release"}))
         _until(ws, lambda m: m["type"] == "status" and m["holder"] is None)
     r = app.put("/api/joints", json={"q_deg": HOME_DEG})  # control released: the page's goals again
