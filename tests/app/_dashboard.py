@@ -9,6 +9,7 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
+from app.contracts.runs import FINAL_STATUSES
 from app.dashboard.main import create_app
 from app.dashboard.settings import Settings
 
@@ -61,11 +62,9 @@ def near(a, b, tol_deg: float = 0.3) -> bool:
     return all(abs(x - y) <= tol_deg for x, y in zip(a, b))
 
 
-FINAL_STATUSES = frozenset({"done", "failed", "cancelled"})
-"""A run in one of these has ended (wait_run returns it; the test asserts the one it expects)."""
-
-
-def wait_run(client: TestClient, run_id: str, timeout: float = 60.0) -> dict:
+def wait_run(client, run_id: str, timeout: float = 60.0) -> dict:
+    """The run once it has ended (any of the contract's final statuses): the caller asserts the
+    one it expects. ``client``: a TestClient, or an httpx.Client on a live server."""
     def final():
         run = client.get(f"/api/estimations/{run_id}").json()
         return run if run["status"] in FINAL_STATUSES else None  # the caller asserts which

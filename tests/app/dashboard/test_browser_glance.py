@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from ..conftest_helpers import wait_for
-from .._dashboard import LiveServer, free_port, make_settings, near
+from .._dashboard import LiveServer, free_port, make_settings, near, wait_run
 
 pytestmark = pytest.mark.browser
 
@@ -222,8 +222,8 @@ def test_a_positioning_run_names_both_positions_on_the_page_in_the_state_and_in_
     _tap(page, "#btn-go")
     wait_for(lambda: "positioning run" in page.locator("#platform-msg").inner_text(), 10, what="the run queued")
     run_id = page.locator("#platform-msg").inner_text().split("positioning run ")[1].split(":")[0]
-    run = wait_for(lambda: (r := _api(live, "GET", f"/api/estimations/{run_id}").json())["status"]
-                   in ("done", "failed") and r, 120, 0.2, what="the positioning run")
+    with httpx.Client(base_url=live.url, timeout=10) as client:
+        run = wait_run(client, run_id, 120)
     out = run["position_outcome"]
     assert run["status"] == "done" and out["success"], run["message"]
     st = wait_for(lambda: (s := _state(live))["active_run"] is None and s["platform"]["measured"]["run_id"] == run_id
