@@ -26,7 +26,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from .dashboard import _WATCH_JS, PROBE_JS, _request, _Server, launch_tablet
+from .dashboard import _WATCH_JS, PROBE_JS, _request, launch_tablet, start_server
 
 _TICK = os.sysconf("SC_CLK_TCK")
 
@@ -91,7 +91,7 @@ def _cpu_between(before: dict, after: dict, seconds: float) -> dict[str, float]:
 def measure(window_s: float = 8.0, init_js: str | None = None) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
-    server = _Server()
+    server = start_server()
     profile = tempfile.mkdtemp(prefix="trirod-cpu-chromium-")
     out: dict[str, Any] = {"window_s": window_s, "init_js": init_js}
     try:

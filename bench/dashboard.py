@@ -38,11 +38,7 @@ import http.client
 import json
 import os
 import shutil
-import signal
-import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -50,79 +46,25 @@ from pathlib import Path
 from typing import Any
 
 from .common import machine_info, summary
+from .serve import HOST, ServeProcess
+from .serve import request as _request
 
-ROOT = Path(__file__).resolve().parent.parent
 PROBE_JS = Path(__file__).resolve().parent / "browser_probe.js"
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
 ]
-HOST = "127.0.0.1"
 TARGETS = {"command_to_rods_p95_s": 0.100, "scene_rate_hz": 30.0, "state_requests_per_s": 500.0,
            "scroll_swipe_moves": 0, "button_to_result_s": 1.0, "tracking_estimates_per_s": 10.0,
            "preview_age_p95_s": 0.300}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
-
-
-def _request(port: int, method: str, path: str, body: Any = None, timeout: float = 10.0) -> tuple[int, Any]:
-    conn = http.client.HTTPConnection(HOST, port, timeout=timeout)
-    try:
-        data = None if body is None else json.dumps(body)
-        conn.request(method, path, body=data, headers={"Content-Type": "application/json"})
-        r = conn.getresponse()
-        raw = r.read()
-        return r.status, json.loads(raw) if raw else None
-    finally:
-        conn.close()
-
-
-class _Server:
-    """``trirod serve`` in a subprocess on a free loopback port."""
-
-    def __init__(self, port: int | None = None) -> None:
-        self.port = port or _free_port()
-        self.data_dir = tempfile.mkdtemp(prefix="trirod-bench-")
-        self.log = open(Path(self.data_dir) / "serve.log", "w+")
-        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        env.pop("TRIROD_TOKEN", None)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--host", HOST, "--port", str(self.port),
-             "--data-dir", self.data_dir, "--sim-force", "0", "0", "-0.3",
-             *os.environ.get("TRIROD_BENCH_SERVE_ARGS", "").split()],
-            cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT,
-        )
-        deadline = time.monotonic() + 180.0
-        while True:
-            if self.proc.poll() is not None:
-                self.log.seek(0)
-                raise RuntimeError(f"trirod serve exited: {self.log.read()[-2000:]}")
-            try:
-                if _request(self.port, "GET", "/api/health", timeout=2.0)[0] == 200:
-                    break
-            except OSError:
-                pass
-            if time.monotonic() > deadline:
-                self.close()
-                raise RuntimeError("trirod serve did not start within 180 s")
-            time.sleep(0.25)
-        self.url = f"http://{HOST}:{self.port}"
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self.log.close()
-        shutil.rmtree(self.data_dir, ignore_errors=True)
+def start_server(port: int | None = None) -> ServeProcess:
+    """The dashboard benchmarks' server: the simulated robot with 0.3 N hanging, plus
+    ``TRIROD_BENCH_SERVE_ARGS``."""
+    return ServeProcess(["--sim-force", "0", "0", "-0.3", *os.environ.get("TRIROD_BENCH_SERVE_ARGS", "").split()],
+                        port=port)
 
 
 # --- in the browser -------------------------------------------------------------------------
@@ -522,7 +464,7 @@ def run(args) -> dict[str, Any]:
                               "note": "server, load clients and headless Chromium (SwiftShader software "
                                       "WebGL) share this machine's cores"}
     t0 = time.perf_counter()
-    server = _Server()
+    server = start_server()
     result["server_start_s"] = time.perf_counter() - t0
     try:
         if os.path.exists(CHROMIUM):

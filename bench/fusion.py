@@ -373,10 +373,10 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
     """The fused 2-sigma band against the true force through ``trirod serve`` (see the module)."""
     from websockets.sync.client import connect
 
-    from bench.dashboard import _request, _Server
+    from bench.dashboard import _request, start_server
 
     rng = np.random.default_rng([seed, 23])
-    server = _Server(int(os.environ.get("TRIROD_BENCH_PORT", "0")) or None)  # default: any free port
+    server = start_server(int(os.environ.get("TRIROD_BENCH_PORT", "0")) or None)  # default: any free port
     msgs: list[tuple[float, dict]] = []
     stop = threading.Event()
 

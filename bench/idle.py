@@ -57,11 +57,11 @@ def run(args) -> dict[str, Any]:
 
     from websockets.sync.client import connect
 
-    from bench.dashboard import _Server
+    from bench.dashboard import start_server
 
     quick = bool(getattr(args, "quick", False))
     window = 10.0 if quick else 30.0
-    server = _Server(int(os.environ.get("TRIROD_BENCH_PORT", "0")) or None)
+    server = start_server(int(os.environ.get("TRIROD_BENCH_PORT", "0")) or None)
     try:
         time.sleep(10.0 if quick else 20.0)  # start-up work (tables, first previews) done
         idle = cores(server.proc.pid, window)

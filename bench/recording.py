@@ -27,9 +27,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,8 +36,8 @@ from typing import Any
 import numpy as np
 
 from .common import machine_info
+from .serve import ServeProcess, free_port
 
-HOST = "127.0.0.1"
 INTERLEAVED = 4
 SEGMENT_S = 15.0
 """Short segments without and with a recording, alternated: the others' load on a shared machine
@@ -48,86 +45,14 @@ changes over minutes, so neighbours see about the same."""
 PORTS = range(8281, 8290)
 
 
-def _port() -> int:
-    for p in PORTS:
-        with socket.socket() as s:
-            try:
-                s.bind((HOST, p))
-            except OSError:
-                continue
-            return p
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
-
-
-class _Server:
-    def __init__(self, data_dir: Path) -> None:
-        import httpx
-
-        self.port = _port()
-        self.url = f"http://{HOST}:{self.port}"
-        self.log = open(data_dir / "serve.log", "a+")
-        env = {**os.environ, "TRIROD_DATA_DIR": str(data_dir)}
-        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)], env=env,
-                                     stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
-        self.http = httpx.Client(base_url=self.url, timeout=30.0)
-        deadline = time.monotonic() + 180
-        while True:
-            if self.proc.poll() is not None:
-                raise RuntimeError("trirod serve exited; see its log in " + str(data_dir))
-            try:
-                if self.http.get("/api/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("trirod serve did not start within 180 s")
-            time.sleep(0.5)
-
-    def call(self, method: str, path: str, body: Any = None) -> Any:
-        r = self.http.request(method, path, json=body)
-        if r.status_code >= 400:
-            raise RuntimeError(f"{method} {path}: HTTP {r.status_code} {r.text}")
-        return r.json()
-
-    def cpu_s(self) -> float:
-        """CPU seconds used so far by the server and its child processes (its session)."""
-        total = 0
-        tick = os.sysconf("SC_CLK_TCK")
-        for pid in os.listdir("/proc"):
-            if not pid.isdigit():
-                continue
-            try:
-                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[3]) == self.proc.pid:  # session id (the server leads its own session)
-                total += int(fields[11]) + int(fields[12])  # utime, stime
-        return total / tick
-
-    def kill(self) -> None:
-        os.killpg(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(10)
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        self.http.close()
-
-
-def _track(server: _Server, seconds: float) -> dict[str, Any]:
+def _track(server: ServeProcess, seconds: float) -> dict[str, Any]:
     """A tracking run of ``seconds``: its estimates per second over its own duration."""
     cpu0 = server.cpu_s()
-    run = server.call("POST", "/api/estimations", {"kind": "joints", "options": {"track": True,
+    run = server.ok("POST", "/api/estimations", {"kind": "joints", "options": {"track": True,
                                                                                  "duration_s": seconds}})
     deadline = time.monotonic() + seconds + 120
     while True:
-        r = server.call("GET", f"/api/estimations/{run['id']}")
+        r = server.ok("GET", f"/api/estimations/{run['id']}")
         if r["status"] in ("done", "failed", "cancelled"):
             break
         if time.monotonic() > deadline:
@@ -204,16 +129,16 @@ def _killed(data: Path) -> dict[str, Any]:
     from app.recording import reader as R
     from app.recording import topics as T
 
-    server = _Server(data)
+    server = ServeProcess(data_dir=data, port=free_port(PORTS))
     try:
-        rec = server.call("POST", "/api/recordings", {"duration_s": 120.0})
-        server.call("POST", "/api/estimations", {"kind": "joints", "options": {"track": True}})
+        rec = server.ok("POST", "/api/recordings", {"duration_s": 120.0})
+        server.ok("POST", "/api/estimations", {"kind": "joints", "options": {"track": True}})
         deadline = time.monotonic() + 120
-        while server.call("GET", f"/api/recordings/{rec['id']}")["messages"].get(T.image_topic("left"), 0) < 20:
+        while server.ok("GET", f"/api/recordings/{rec['id']}")["messages"].get(T.image_topic("left"), 0) < 20:
             if time.monotonic() > deadline:
                 raise RuntimeError("no frames recorded")
             time.sleep(0.2)
-        written = server.call("GET", f"/api/recordings/{rec['id']}")
+        written = server.ok("GET", f"/api/recordings/{rec['id']}")
     finally:
         server.kill()
     path = data / "recordings" / rec["file"]
@@ -235,16 +160,16 @@ def run(args) -> dict[str, Any]:
                            "load_average_at_start": list(os.getloadavg())}
     with tempfile.TemporaryDirectory(prefix="trirod-bench-rec-") as tmp:
         data = Path(tmp)
-        server = _Server(data)
+        server = ServeProcess(data_dir=data, port=free_port(PORTS))
         try:
             log("warming up (the estimators' table, the first tracked frames) ...")
             _track(server, 5.0)
             log(f"baseline: {seconds:g} s of tracking without recording ...")
             base1 = _track(server, seconds)
             log(f"  {base1['rate_hz']:.2f} estimates/s; now with a recording ...")
-            rec = server.call("POST", "/api/recordings", {"duration_s": seconds + 30.0})
+            rec = server.ok("POST", "/api/recordings", {"duration_s": seconds + 30.0})
             recorded = _track(server, seconds)
-            final = server.call("DELETE", f"/api/recordings/{rec['id']}")
+            final = server.ok("DELETE", f"/api/recordings/{rec['id']}")
             log(f"  {recorded['rate_hz']:.2f} estimates/s; a second baseline ...")
             base2 = _track(server, seconds)
             log(f"  {base2['rate_hz']:.2f} estimates/s")
@@ -252,9 +177,9 @@ def run(args) -> dict[str, Any]:
             pairs = []
             for _ in range(INTERLEAVED if not quick else 1):
                 without = _track(server, SEGMENT_S)
-                seg = server.call("POST", "/api/recordings", {"duration_s": SEGMENT_S + 30.0})
+                seg = server.ok("POST", "/api/recordings", {"duration_s": SEGMENT_S + 30.0})
                 with_rec = _track(server, SEGMENT_S)
-                server.call("DELETE", f"/api/recordings/{seg['id']}")
+                server.ok("DELETE", f"/api/recordings/{seg['id']}")
                 pairs.append((without["rate_hz"], with_rec["rate_hz"]))
                 log(f"  {without['rate_hz']:.2f} / {with_rec['rate_hz']:.2f} estimates/s")
         finally:

@@ -37,12 +37,10 @@ The load average is reported at the start and the end: the machine is shared.
 
 from __future__ import annotations
 
-import http.client
 import json
 import math
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -55,9 +53,9 @@ from typing import Any, Callable
 import numpy as np
 
 from .common import machine_info
+from .serve import ServeProcess
 
 ROOT = Path(__file__).resolve().parents[1]
-HOST = "127.0.0.1"
 CASES = ("sinusoid", "steps", "hung_load", "wall", "silent", "disconnect")
 HOME_Q_DEG = (30.0, 30.0, 30.0)
 TARGETS = {"tracking_p95_m": 0.5e-3, "rtt_p95_s": 0.020, "force_mean_error_n": 0.020, "hold_s": 0.100}
@@ -74,72 +72,12 @@ def log(msg: str) -> None:
 
 
 # --------------------------------------------------------------------------------------- server
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """``trirod serve`` (simulated robot) in a subprocess on a loopback port."""
-
-    def __init__(self, *, seed: int, servo_calibration: Path | None) -> None:
-        self.port = int(os.environ.get("TRIROD_BENCH_PORT", "0")) or _free_port()
-        self.data_dir = tempfile.mkdtemp(prefix="trirod-bench-teleop-")
-        self.log_file = open(Path(self.data_dir) / "serve.log", "w+")
-        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        env.pop("TRIROD_TOKEN", None)
-        extra = ["--servo-calibration", str(servo_calibration)] if servo_calibration is not None else []
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--host", HOST, "--port", str(self.port),
-             "--data-dir", self.data_dir, "--twin-seed", str(seed), "--sim-force", "0", "0", "0", *extra],
-            cwd=ROOT, env=env, stdout=self.log_file, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 240.0
-        while True:
-            if self.proc.poll() is not None:
-                self.log_file.seek(0)
-                raise RuntimeError(f"trirod serve exited: {self.log_file.read()[-2000:]}")
-            try:
-                if self.request("GET", "/api/health", timeout=2.0)[0] == 200:
-                    break
-            except OSError:
-                pass
-            if time.monotonic() > deadline:
-                self.close()
-                raise RuntimeError("trirod serve did not start within 240 s")
-            time.sleep(0.25)
-        self.ws_base = f"ws://{HOST}:{self.port}"
-
-    def request(self, method: str, path: str, body: Any = None, timeout: float = 10.0) -> tuple[int, Any]:
-        conn = http.client.HTTPConnection(HOST, self.port, timeout=timeout)
-        try:
-            conn.request(method, path, body=None if body is None else json.dumps(body),
-                         headers={"Content-Type": "application/json"})
-            r = conn.getresponse()
-            raw = r.read()
-            return r.status, json.loads(raw) if raw else None
-        finally:
-            conn.close()
-
-    def ok(self, method: str, path: str, body: Any = None, timeout: float = 10.0) -> Any:
-        status, data = self.request(method, path, body, timeout)
-        if status >= 300:
-            raise RuntimeError(f"{method} {path}: {status} {data}")
-        return data
-
-    def state(self) -> dict:
-        return self.ok("GET", "/api/state")
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self.log_file.close()
-        shutil.rmtree(self.data_dir, ignore_errors=True)
+def start_server(*, seed: int, servo_calibration: Path | None) -> ServeProcess:
+    """``trirod serve`` on the twin of ``seed`` (``TRIROD_BENCH_PORT``: its port), with a servo calibration."""
+    extra = ["--servo-calibration", str(servo_calibration)] if servo_calibration is not None else []
+    return ServeProcess(["--twin-seed", str(seed), "--sim-force", "0", "0", "0", *extra],
+                        port=int(os.environ.get("TRIROD_BENCH_PORT", "0")) or None, start_timeout_s=240.0,
+                        prefix="trirod-bench-teleop-")
 
 
 # --------------------------------------------------------------------------------------- master
@@ -378,7 +316,7 @@ def link_figures(master: Master) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------------------- the cases
-def _home(server: Server) -> None:
+def _home(server: ServeProcess) -> None:
     status, _ = server.request("PUT", "/api/joints", {"q_deg": list(HOME_Q_DEG)})
     if status != 200:
         raise RuntimeError(f"cannot go home: {status}")
@@ -391,7 +329,7 @@ def _home(server: Server) -> None:
     raise RuntimeError("the robot did not reach its home pose")
 
 
-def _engaged_master(server: Server, mapping: dict | None = None, name: str = "bench-master",
+def _engaged_master(server: ServeProcess, mapping: dict | None = None, name: str = "bench-master",
                     passivity: bool = True) -> tuple[Master, float]:
     master = Master(f"{server.ws_base}/api/teleop", name=name, mapping=mapping, passivity=passivity)
     master.take()
@@ -401,7 +339,7 @@ def _engaged_master(server: Server, mapping: dict | None = None, name: str = "be
     return master, time.monotonic()
 
 
-def case_sinusoid(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
+def case_sinusoid(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]:
     out: dict[str, Any] = {}
     A, f = 0.010, 1.0
     cycles = 3 if quick else 5
@@ -431,7 +369,7 @@ def case_sinusoid(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
     return out
 
 
-def _goals_baseline(server: Server, truth: Truth, A: float, f: float, cycles: int) -> dict[str, Any]:
+def _goals_baseline(server: ServeProcess, truth: Truth, A: float, f: float, cycles: int) -> dict[str, Any]:
     """The sinusoid along x as joint goals (``PUT /api/joints`` at 50 Hz, IK in the client):
     the motion service's goal queue, its approach filter and speed bound."""
     from model import DEFAULT_CONFIG, solve, solve_ik
@@ -477,7 +415,7 @@ def _goals_baseline(server: Server, truth: Truth, A: float, f: float, cycles: in
 class _StateWatcher:
     """``WS /api/state/ws`` at 100 Hz in a thread: (receipt time, state) pairs."""
 
-    def __init__(self, server: Server) -> None:
+    def __init__(self, server: ServeProcess) -> None:
         from websockets.sync.client import connect
 
         self.ws = connect(f"{server.ws_base}/api/state/ws?rate_hz=100", max_size=2**22, compression=None)
@@ -500,7 +438,7 @@ class _StateWatcher:
         self._t.join(2.0)
 
 
-def case_steps(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
+def case_steps(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]:
     _home(server)
     master, t_engage = _engaged_master(server)
     steps = [np.array([0.003, 0, 0]), np.zeros(3), np.array([0, 0.003, 0]), np.zeros(3), np.array([0, 0, 0.003])]
@@ -539,7 +477,7 @@ def case_steps(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
     return out
 
 
-def _load_schedule(server: Server, master: Master, loads: list[float], hold: float) -> list[tuple[float, np.ndarray]]:
+def _load_schedule(server: ServeProcess, master: Master, loads: list[float], hold: float) -> list[tuple[float, np.ndarray]]:
     """Hang each load for ``hold`` s while the master holds the handle still; (time, load) pairs."""
     schedule = []
     for fz in loads:
@@ -586,7 +524,7 @@ def _transparency(master: Master, schedule: list[tuple[float, np.ndarray]], forc
             "periods": len(all_err), "settle_s": skip, "per_load": loads}
 
 
-def case_hung_load(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
+def case_hung_load(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]:
     loads = [0.1, 0.3] if quick else [0.1, 0.3, 0.5]
     hold = 3.0 if quick else 4.0
     out: dict[str, Any] = {}
@@ -625,7 +563,7 @@ def case_hung_load(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
     return out
 
 
-def _wait_run(server: Server, run_id: str, master: Master, timeout: float = 60.0) -> dict:
+def _wait_run(server: ServeProcess, run_id: str, master: Master, timeout: float = 60.0) -> dict:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         master.run(rigid(lambda t: np.zeros(3)), 0.2)
@@ -637,7 +575,7 @@ def _wait_run(server: Server, run_id: str, master: Master, timeout: float = 60.0
     raise RuntimeError(f"run {run_id} did not finish")
 
 
-def case_wall(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
+def case_wall(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]:
     from model import DEFAULT_CONFIG, solve
     from model.mechanics.contact import SpringWall
 
@@ -705,7 +643,7 @@ def case_wall(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
     return out
 
 
-def case_silent(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
+def case_silent(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]:
     _home(server)
     master, _ = _engaged_master(server)
 
@@ -738,7 +676,7 @@ def case_silent(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
     return out
 
 
-def case_disconnect(server: Server, truth: Truth, quick: bool) -> dict[str, Any]:
+def case_disconnect(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]:
     _home(server)
     master, _ = _engaged_master(server)
     watcher = _StateWatcher(server)
@@ -765,7 +703,7 @@ def case_disconnect(server: Server, truth: Truth, quick: bool) -> dict[str, Any]
     return out
 
 
-def force_stream_baseline(server: Server, seconds: float) -> dict[str, Any]:
+def force_stream_baseline(server: ServeProcess, seconds: float) -> dict[str, Any]:
     """``WS /api/force/ws``: servo read to receipt (no inverse kinematics, nothing sent back)."""
     from websockets.sync.client import connect
 
@@ -812,7 +750,7 @@ def run(args) -> dict[str, Any]:
         cal, cal_s = _servo_calibration(seed, quick, work)
         result["servo_calibration_s"] = cal_s
         log(f"servos calibrated in {cal_s:.0f} s" if cal else "servos not calibrated")
-        server = Server(seed=seed, servo_calibration=cal)
+        server = start_server(seed=seed, servo_calibration=cal)
         try:
             truth = Truth(seed)
             result["force_stream_baseline"] = force_stream_baseline(server, 3.0)
