@@ -8,32 +8,22 @@ reason when it or the playwright package is missing. Screenshots go to artifacts
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import httpx
 import pytest
 
 from ..conftest_helpers import wait_for
+from .._browser import ARTIFACTS, require_chromium, tablet_context
 from .._dashboard import SAFE_Q_DEG, LiveServer, free_port, make_settings, near
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
 ROOT = Path(__file__).resolve().parents[3]
-ARTIFACTS = ROOT / "artifacts" / "dashboard"
 PROBE_JS = ROOT / "bench" / "browser_probe.js"
-CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-]
 VIEWPORTS = {"portrait": (820, 1180), "landscape": (1180, 820)}
 
-if not os.path.exists(CHROMIUM):
-    pytest.skip(f"Chromium not installed at {CHROMIUM} (make browser installs it as root)", allow_module_level=True)
-sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+require_chromium()  # else the module is skipped, and says why
 
 
 @pytest.fixture(scope="module")
@@ -46,17 +36,8 @@ def live(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def context(live):  # closes before the server stops (no stream left open at shutdown)
-    profile = tempfile.mkdtemp(prefix="trirod-chromium-")
-    with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            profile, executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS, has_touch=True,
-            viewport={"width": 820, "height": 1180},
-        )
-        ctx.add_init_script(path=str(PROBE_JS))
-        ctx.set_default_timeout(30_000)
+    with tablet_context(init_script=PROBE_JS) as ctx:
         yield ctx
-        ctx.close()
-    shutil.rmtree(profile, ignore_errors=True)
 
 
 def _api(live, method, path, body=None):

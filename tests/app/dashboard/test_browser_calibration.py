@@ -4,28 +4,19 @@ Debian's Chromium, skipped with the reason when it or playwright is missing)."""
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
-from pathlib import Path
 
 import httpx
 import pytest
 
+from .._browser import ARTIFACTS, require_chromium, tablet_context
 from .._dashboard import LiveServer, free_port, make_settings
 from ..conftest_helpers import wait_for
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts" / "dashboard"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 W, H = 820, 1180
 
-if not os.path.exists(CHROMIUM):
-    pytest.skip(f"Chromium not installed at {CHROMIUM} (make browser installs it as root)", allow_module_level=True)
-sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+require_chromium()  # else the module is skipped, and says why
 
 
 @pytest.fixture(scope="module")
@@ -37,17 +28,11 @@ def live(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(live):
-    profile = tempfile.mkdtemp(prefix="trirod-chromium-")
-    with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True, args=ARGS,
-                                                   has_touch=True, viewport={"width": W, "height": H})
-        ctx.set_default_timeout(30_000)
+    with tablet_context(W, H) as ctx:
         pg = ctx.new_page()
         pg.goto(live.url + "/")
         wait_for(lambda: pg.locator("#pill-mode").inner_text() in ("ready", "moving"), 20, what="the state stream")
         yield pg
-        ctx.close()
-    shutil.rmtree(profile, ignore_errors=True)
 
 
 def _tap(page, selector):

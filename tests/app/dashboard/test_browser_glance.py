@@ -12,11 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
-import tempfile
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import httpx
@@ -24,14 +20,11 @@ import numpy as np
 import pytest
 
 from ..conftest_helpers import wait_for
+from .._browser import ARTIFACTS, require_chromium, tablet_context
 from .._dashboard import LiveServer, free_port, make_settings, near, wait_run
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts" / "dashboard"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 VIEWPORTS = {"portrait": (820, 1180), "landscape": (1180, 820)}
 TOUCH_PX = 44.0
 """The smallest touch target (the common guideline, WCAG 2.5.5 and the platforms')."""
@@ -47,9 +40,7 @@ RECORD_RUN = SimpleNamespace(  # what a model calibration run of an earlier sess
 MADE_AT = 1_767_000_000.0
 """When that calibration was applied [Unix s] (late December 2025)."""
 
-if not os.path.exists(CHROMIUM):
-    pytest.skip(f"Chromium not installed at {CHROMIUM} (make browser installs it as root)", allow_module_level=True)
-sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+require_chromium()  # else the module is skipped, and says why
 
 
 @pytest.fixture(scope="module")
@@ -71,14 +62,8 @@ def live(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def context(live):
-    profile = tempfile.mkdtemp(prefix="trirod-chromium-")
-    with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True, args=ARGS,
-                                                   has_touch=True, viewport={"width": 820, "height": 1180})
-        ctx.set_default_timeout(30_000)
+    with tablet_context() as ctx:
         yield ctx
-        ctx.close()
-    shutil.rmtree(profile, ignore_errors=True)
 
 
 def _api(live, method, path, body=None):

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-import tempfile
-from pathlib import Path
 
 import httpx
 import pytest
@@ -13,30 +9,19 @@ import pytest
 from app.dashboard.replay import build_replay_setup
 
 from ..conftest_helpers import wait_for
+from .._browser import ARTIFACTS, require_chromium, tablet_context
 from .._dashboard import RECORDING_PORTS, LiveServer, free_port_in, make_settings
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts" / "dashboard"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
-if not os.path.exists(CHROMIUM):
-    pytest.skip(f"Chromium not installed at {CHROMIUM} (make browser installs it as root)", allow_module_level=True)
-sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+require_chromium()  # else the module is skipped, and says why
 
 
 @pytest.fixture(scope="module")
 def browser():
-    profile = tempfile.mkdtemp(prefix="trirod-chromium-")
-    with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True, args=ARGS,
-                                                   has_touch=True, viewport={"width": 820, "height": 1180})
-        ctx.set_default_timeout(30_000)
+    with tablet_context() as ctx:
         yield ctx
-        ctx.close()
-    shutil.rmtree(profile, ignore_errors=True)
 
 
 def test_the_record_button_records_shows_time_and_size_then_stops_and_a_replay_plays_it(browser, tmp_path):

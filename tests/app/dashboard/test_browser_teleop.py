@@ -6,29 +6,20 @@ when it or playwright is missing)."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
+from .._browser import ARTIFACTS, require_chromium, tablet_context
 from .._dashboard import LiveServer, free_port, make_settings
 from ..conftest_helpers import wait_for
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-ARTIFACTS = Path(__file__).resolve().parents[3] / "artifacts" / "dashboard"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 W, H = 820, 1180
 
-if not os.path.exists(CHROMIUM):
-    pytest.skip(f"Chromium not installed at {CHROMIUM} (make browser installs it as root)", allow_module_level=True)
-sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+require_chromium()  # else the module is skipped, and says why
 
 
 @pytest.fixture(scope="module")
@@ -86,12 +77,8 @@ def _wait_for_dialogs(page, dialogs: list[str], n: int, timeout_s: float = 30.0)
 
 
 def test_the_card_shows_the_master_and_takes_control_over_only_when_asked_to(live):
-    profile = tempfile.mkdtemp(prefix="trirod-chromium-")
     master = None
-    with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True, args=ARGS,
-                                                   has_touch=True, viewport={"width": W, "height": H})
-        ctx.set_default_timeout(30_000)
+    with tablet_context(W, H) as ctx:
         try:
             page = ctx.new_page()
             page.goto(live.url + "/")
@@ -128,5 +115,3 @@ def test_the_card_shows_the_master_and_takes_control_over_only_when_asked_to(liv
         finally:
             if master is not None:
                 master.close()
-            ctx.close()
-    shutil.rmtree(profile, ignore_errors=True)
