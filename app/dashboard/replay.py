@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from app.contracts.recordings import ReplayPublic
 from app.recording import reader as R
 from app.recording import topics as T
 from app.recording.messages import decode_image
@@ -33,19 +33,6 @@ REPLAY_PROFILE_ACCELERATION = SafetyLimits().stream_acceleration
 """A recording does not say which profile its servos followed: the fastest the servo layer
 sets (the stream's), so that the replayed currents' inertia term is never trusted beyond it."""
 MAX_SPEED = 10.0
-
-
-@dataclass(frozen=True)
-class ReplayStatus:
-    file: str
-    duration_s: float
-    position_s: float
-    playing: bool
-    speed: float
-    started_at: float
-    """Unix time of the recording's start [s]."""
-    frames: int
-    servo_readings: int
 
 
 class Replay:
@@ -94,7 +81,7 @@ class Replay:
         return min(max(p, 0.0), self.duration_s)
 
     def control(self, *, playing: bool | None = None, speed: float | None = None,
-                position_s: float | None = None) -> ReplayStatus:
+                position_s: float | None = None) -> ReplayPublic:
         with self._lock:
             now = time.monotonic()
             if self._playing:
@@ -115,13 +102,13 @@ class Replay:
                 self._playing = bool(playing)
         return self.status()
 
-    def status(self) -> ReplayStatus:
+    def status(self) -> ReplayPublic:
         p = self.position()
         with self._lock:
             playing = self._playing and p < self.duration_s
             speed = self._speed
-        return ReplayStatus(self.path.name, self.duration_s, p, playing, speed, self.t0 * 1e-9, len(self.frames),
-                            len(self.servo_t))
+        return ReplayPublic(file=self.path.name, duration_s=self.duration_s, position_s=p, playing=playing, speed=speed,
+                            started_at=self.t0 * 1e-9, frames=len(self.frames), servo_readings=len(self.servo_t))
 
     # ------------------------------------------------------------------ what was then
     def _now_ns(self) -> int:

@@ -19,14 +19,10 @@ def _replay(request: Request):
     return replay
 
 
-def _public(status) -> ReplayPublic:
-    return ReplayPublic(**vars(status))
-
-
 @router.get("", response_model=ReplayPublic, responses=errors(404))
 def get_replay(request: Request) -> ReplayPublic:
     """Where the replay stands: position, speed, playing or paused, the recording's length."""
-    return _public(_replay(request).status())
+    return _replay(request).status()
 
 
 @router.put("", response_model=ReplayPublic, responses=errors(401, 404, 413, 422))
@@ -34,4 +30,4 @@ def control_replay(body: ReplayControl, request: Request, _auth: TokenDep) -> Re
     """Play or pause, seek (``position_s`` from the start), change the speed (0.1 to 10): the
     servos and cameras of the dashboard follow the recording's clock."""
     replay = _replay(request)
-    return _public(replay.control(playing=body.playing, speed=body.speed, position_s=body.position_s))
+    return replay.control(playing=body.playing, speed=body.speed, position_s=body.position_s)
