@@ -4,27 +4,19 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import struct
 
 import pytest
 
 from app.recording import topics as T
 
-from .._dashboard import client_for, make_settings
+from .._dashboard import client_for, free_port_in, make_settings
 
 websockets = pytest.importorskip("websockets")
 
 
-def _port() -> int:
-    for p in range(8290, 8300):  # this suite's range for Foxglove live servers
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", p))
-            except OSError:
-                continue
-            return p
-    pytest.skip("no free port in 8290..8299")
+FOXGLOVE_PORTS = range(8290, 8300)
+"""This suite's range for Foxglove live servers."""
 
 
 async def _first_servo_message(port: int) -> tuple[set[str], dict, dict]:
@@ -49,7 +41,7 @@ async def _first_servo_message(port: int) -> tuple[set[str], dict, dict]:
 
 
 def test_the_live_stream_advertises_the_recordings_topics_and_sends_servo_readings(tmp_path):
-    port = _port()
+    port = free_port_in(FOXGLOVE_PORTS)
     for _client in client_for(make_settings(tmp_path, foxglove_port=port)):
         topics, servo, reading = asyncio.run(_first_servo_message(port))
     assert set(T.topics_of(["left", "right"])) <= topics
