@@ -25,6 +25,8 @@ import numpy as np
 from model.design import SCORING_VERSION, Design, DesignScores, DesignSpec, evaluate_design
 from model.mechanics.solver import solve
 
+from .sweeps import run_on_dask
+
 
 def design_key(spec: DesignSpec, design: Design) -> str:
     """What a design's scores depend on (the task and the front's objectives do not count)."""
@@ -115,7 +117,7 @@ def run_designs(
 
     if todo:
         if scheduler is not None or client is not None:
-            _run_dask(spec, designs, todo, finish, scheduler, client)
+            run_on_dask(evaluate_design, [(i, (spec, designs[i])) for i in todo], finish, scheduler, client)
         elif (workers or os.cpu_count() or 1) == 1:
             for i in todo:
                 finish(i, evaluate_design(spec, designs[i]))
@@ -127,22 +129,3 @@ def run_designs(
                 for fut in as_completed(futures):
                     finish(futures[fut], fut.result())
     return [done[i] for i in range(len(designs))]
-
-
-def _run_dask(spec: DesignSpec, designs: list[Design], todo: list[int],
-              finish: Callable[[int, DesignScores], None], scheduler: str | None, client: Any) -> None:
-    try:
-        from distributed import Client
-        from distributed import as_completed as dask_completed
-    except ImportError:  # pragma: no cover - optional extra
-        raise ValueError("a Dask scheduler needs the optional extra: pip install 'trirod[dask]'") from None
-    own = client is None
-    if own:
-        client = Client(scheduler)
-    try:
-        futures = {client.submit(evaluate_design, spec, designs[i], pure=False): i for i in todo}
-        for fut in dask_completed(list(futures)):
-            finish(futures[fut], fut.result())
-    finally:
-        if own:
-            client.close()

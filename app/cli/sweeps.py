@@ -171,7 +171,7 @@ def run_sweeps(
     jobs = [((k, c), sweeps[k][0], points[chunks[c]]) for k, c in todo]
     if jobs:
         if executor == "dask":
-            _run_dask(jobs, finish, scheduler, client)
+            run_on_dask(evaluate_path, [(task, (spec, path)) for task, spec, path in jobs], finish, scheduler, client)
         elif executor == "serial" or (workers == 1 and executor == "process"):
             for task, spec, path in jobs:
                 finish(task, evaluate_path(spec, path))
@@ -191,10 +191,10 @@ def run_sweeps(
             for k, (spec, _) in enumerate(sweeps)]
 
 
-def _run_dask(
-    jobs: list[tuple[tuple[int, int], SweepSpec, np.ndarray]],
-    finish: Callable[[tuple[int, int], dict[str, np.ndarray]], None], scheduler: str | None, client: Any,
-) -> None:
+def run_on_dask(fn: Callable[..., Any], jobs: list[tuple[Any, tuple]], finish: Callable[[Any, Any], None],
+                scheduler: str | None, client: Any) -> None:
+    """``fn(*args)`` of every ``(key, args)`` on a Dask cluster (the ``client``, or one on
+    ``scheduler`` opened and closed here), ``finish(key, result)`` as each completes."""
     try:
         from distributed import Client
         from distributed import as_completed as dask_completed
@@ -204,7 +204,7 @@ def _run_dask(
     if own:
         client = Client(scheduler)
     try:
-        futures = {client.submit(evaluate_path, spec, path, pure=False): task for task, spec, path in jobs}
+        futures = {client.submit(fn, *args, pure=False): key for key, args in jobs}
         for fut in dask_completed(list(futures)):
             finish(futures[fut], fut.result())
     finally:
