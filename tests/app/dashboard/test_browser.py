@@ -10,18 +10,20 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import httpx
 import pytest
 
 from ..conftest_helpers import wait_for
-from .._browser import ARTIFACTS, require_chromium, tablet_context
+from .._browser import ARTIFACTS, VIEWPORTS, require_chromium, tablet_context
+from .._browser import api as _api
+from .._browser import open_dashboard as _open
+from .._browser import overlaps as _overlaps
+from .._browser import state as _state
 from .._dashboard import SAFE_Q_DEG, LiveServer, free_port, make_settings, near
 
 pytestmark = pytest.mark.browser
 
 ROOT = Path(__file__).resolve().parents[3]
 PROBE_JS = ROOT / "bench" / "browser_probe.js"
-VIEWPORTS = {"portrait": (820, 1180), "landscape": (1180, 820)}
 
 require_chromium()  # else the module is skipped, and says why
 
@@ -40,31 +42,12 @@ def context(live):  # closes before the server stops (no stream left open at shu
         yield ctx
 
 
-def _api(live, method, path, body=None):
-    return httpx.request(method, live.url + path, json=body, timeout=10)
-
-
-def _state(live):
-    return _api(live, "GET", "/api/state").json()
-
-
 def _home(live, q=(0.0, 0.0, 0.0)):
     _api(live, "POST", "/api/stop/release")
     assert _api(live, "PUT", "/api/simulation/load", {"force_n": [0, 0, 0]}).status_code == 200
     assert _api(live, "PUT", "/api/joints", {"q_deg": list(q)}).status_code == 200
     wait_for(lambda: near(_state(live)["joints"]["present_deg"], q) and not _state(live)["joints"]["moving"], 20,
              what=f"the robot at {q}")
-
-
-def _open(context, live, viewport, *, scene: bool = True):
-    w, h = VIEWPORTS[viewport]
-    page = context.new_page()
-    page.set_viewport_size({"width": w, "height": h})
-    page.goto(live.url + "/")
-    if scene:
-        page.frame_locator("#viser").locator("canvas[data-engine]").wait_for(state="visible", timeout=40_000)
-    wait_for(lambda: page.locator("#pill-mode").inner_text() in ("ready", "moving"), 20, what="the state stream")
-    return page
 
 
 def _gesture(page, x0, y0, x1, y1, steps=10):
@@ -90,11 +73,6 @@ def _centre(box):
 def _inside(box, w, h):
     return box is not None and box["x"] >= 0 and box["y"] >= 0 and box["x"] + box["width"] <= w + 0.5 and (
         box["y"] + box["height"] <= h + 0.5)
-
-
-def _overlaps(a, b):
-    return not (a["x"] + a["width"] <= b["x"] or b["x"] + b["width"] <= a["x"] or
-                a["y"] + a["height"] <= b["y"] or b["y"] + b["height"] <= a["y"])
 
 
 @pytest.mark.parametrize("viewport", list(VIEWPORTS))

@@ -8,7 +8,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from .._browser import ARTIFACTS, require_chromium, tablet_context
+from .._browser import ARTIFACTS, require_chromium, tablet_context, tap
 from .._dashboard import LiveServer, free_port, make_settings
 from ..conftest_helpers import wait_for
 
@@ -35,39 +35,31 @@ def page(live):
         yield pg
 
 
-def _tap(page, selector):
-    loc = page.locator(selector)
-    loc.scroll_into_view_if_needed()
-    box = loc.bounding_box()
-    assert box["height"] >= 44 and box["width"] >= 44, (selector, box)  # a touch target
-    page.touchscreen.tap(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-
-
 def test_a_camera_calibration_from_the_page(page, live):
     before = httpx.get(live.url + "/api/calibration").json()
     summary = page.locator("#card-calibration > summary").bounding_box()
     assert summary["x"] >= 0 and summary["x"] + summary["width"] <= W and summary["y"] + summary["height"] <= H
     assert not page.locator("#cal-open").is_visible()  # collapsed by default
-    _tap(page, "#card-calibration > summary")
+    tap(page, "#card-calibration > summary", min_px=44)
     assert page.locator("#cal-open").is_visible() and page.locator("#cal-capture").is_disabled()
-    _tap(page, "#cal-open")
+    tap(page, "#cal-open", min_px=44)
     wait_for(lambda: "reference view" in page.locator("#cal-msg").inner_text(), 10, what="the session")
     for k in range(1, 5):
-        _tap(page, "#cal-capture")
+        tap(page, "#cal-capture", min_px=44)
         wait_for(lambda n=k: page.locator(".cal-view").count() == n and page.locator("#cal-capture").is_enabled(), 60,
                  0.1, what=f"view {k}")
     first = page.locator(".cal-view").first
     assert "reference" in first.inner_text() and first.inner_text().count("54 corners") == 2
     wait_for(lambda: page.evaluate("Array.from(document.querySelectorAll('.cal-view img')).every(i => i.complete && "
                                    "i.naturalWidth === 640)"), 20, what="the detection previews")
-    _tap(page, "#cal-run")
+    tap(page, "#cal-run", min_px=44)
     wait_for(lambda: "Report: RMS" in page.locator("#cal-report").inner_text(), 30, 0.1, what="the report")
     report = page.locator("#cal-report").inner_text()
     assert "left" in report and "right" in report and "less than 50 %" in report and "baseline" in report
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "calibration_portrait.png"))
     assert httpx.get(live.url + "/api/calibration").json() == before  # nothing saved yet
-    _tap(page, "#cal-save")
+    tap(page, "#cal-save", min_px=44)
     wait_for(lambda: page.locator("#cal-msg").inner_text().startswith("saved"), 10, what="saved")
     after = httpx.get(live.url + "/api/calibration").json()
     assert after["source"].endswith("calibration.json") and after["cameras"] != before["cameras"]

@@ -20,12 +20,15 @@ import numpy as np
 import pytest
 
 from ..conftest_helpers import wait_for
-from .._browser import ARTIFACTS, require_chromium, tablet_context
+from .._browser import ARTIFACTS, VIEWPORTS, require_chromium, tablet_context, tap
+from .._browser import api as _api
+from .._browser import open_dashboard as _open
+from .._browser import overlaps as _overlaps
+from .._browser import state as _state
 from .._dashboard import LiveServer, free_port, make_settings, near, wait_run
 
 pytestmark = pytest.mark.browser
 
-VIEWPORTS = {"portrait": (820, 1180), "landscape": (1180, 820)}
 TOUCH_PX = 44.0
 """The smallest touch target (the common guideline, WCAG 2.5.5 and the platforms')."""
 OFFSETS_DEG = (0.21, -0.34, 0.12)
@@ -66,41 +69,10 @@ def context(live):
         yield ctx
 
 
-def _api(live, method, path, body=None):
-    return httpx.request(method, live.url + path, json=body, timeout=10)
-
-
-def _state(live):
-    return _api(live, "GET", "/api/state").json()
-
-
 def _home(live, q=(0.0, 0.0, 0.0)):
     assert _api(live, "PUT", "/api/joints", {"q_deg": list(q)}).status_code == 200
     wait_for(lambda: near((s := _state(live))["joints"]["present_deg"], q) and not s["joints"]["moving"], 20,
              what=f"the robot at {q}")
-
-
-def _open(context, live, viewport, *, scene=True):
-    w, h = VIEWPORTS[viewport]
-    page = context.new_page()
-    page.set_viewport_size({"width": w, "height": h})
-    page.goto(live.url + "/")
-    if scene:
-        page.frame_locator("#viser").locator("canvas[data-engine]").wait_for(state="visible", timeout=40_000)
-    wait_for(lambda: page.locator("#pill-mode").inner_text() in ("ready", "moving"), 20, what="the state stream")
-    return page
-
-
-def _tap(page, selector):
-    loc = page.locator(selector)
-    loc.scroll_into_view_if_needed()
-    box = loc.bounding_box()
-    page.touchscreen.tap(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-
-
-def _overlaps(a, b):
-    return not (a["x"] + a["width"] <= b["x"] or b["x"] + b["width"] <= a["x"] or
-                a["y"] + a["height"] <= b["y"] or b["y"] + b["height"] <= a["y"])
 
 
 # every control a finger can reach, measured as laid out (not rendered: skipped), with its label
@@ -122,7 +94,7 @@ def test_every_control_is_a_44_px_target_with_a_visible_label_at_both_sizes(cont
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     _home(live)
     page = _open(context, live, "portrait", scene=False)
-    _tap(page, "#card-calibration > summary")  # its controls too
+    tap(page, "#card-calibration > summary")  # its controls too
     wait_for(lambda: page.locator("#cal-open").is_visible(), 5, what="the calibration card open")
     for viewport, (w, h) in VIEWPORTS.items():
         page.set_viewport_size({"width": w, "height": h})
@@ -200,11 +172,11 @@ def test_a_positioning_run_names_both_positions_on_the_page_in_the_state_and_in_
     start = np.asarray(_state(live)["platform"]["position_m"])
     target_mm = np.round(1e3 * start + [3.0, -2.0, -8.0], 1)
     for k, axis in enumerate("xyz"):  # typed by touch, as a person does
-        _tap(page, f"#t{axis}")
+        tap(page, f"#t{axis}")
         page.keyboard.type(f"{target_mm[k]:.1f}")
-    _tap(page, "#corrected")
+    tap(page, "#corrected")
     assert page.locator("#corrected").is_checked()
-    _tap(page, "#btn-go")
+    tap(page, "#btn-go")
     wait_for(lambda: "positioning run" in page.locator("#platform-msg").inner_text(), 10, what="the run queued")
     run_id = page.locator("#platform-msg").inner_text().split("positioning run ")[1].split(":")[0]
     with httpx.Client(base_url=live.url, timeout=10) as client:
@@ -236,7 +208,7 @@ def test_a_positioning_run_names_both_positions_on_the_page_in_the_state_and_in_
              what="the run in the Estimation list")
     # a corrected Go with empty boxes stays where the cameras see the sphere, an open-loop one where the model does
     assert [page.locator(f"#t{a}").get_attribute("placeholder") for a in "xyz"] == [f"{1e3 * v:.1f}" for v in meas]
-    _tap(page, "#corrected")
+    tap(page, "#corrected")
     assert [page.locator(f"#t{a}").get_attribute("placeholder") for a in "xyz"] == [f"{1e3 * v:.1f}" for v in model]
 
     # the 3-D view: the model's sphere (solid) and the cameras' (a green wireframe), each labelled
@@ -259,7 +231,7 @@ def test_a_positioning_run_names_both_positions_on_the_page_in_the_state_and_in_
     assert (shown & ~hidden).sum() >= 30 and (hidden & ~shown).sum() <= 5, (shown.sum(), hidden.sum())
 
     # the robot moves on: the measurement is of another pose, and all three places say so
-    _tap(page, 'button[aria-label="z plus"]')
+    tap(page, 'button[aria-label="z plus"]')
     wait_for(lambda: _state(live)["platform"]["measured"]["stale"], 20, what="the stale measurement")
     wait_for(lambda: "stale" in page.locator("#s-meas").inner_text(), 5, what="the page's stale mark")
     assert page.locator("#row-diff").is_hidden()
@@ -286,7 +258,7 @@ def test_after_a_reload_the_calibration_card_says_what_is_in_use_and_polls_no_40
     page.on("response", lambda r: bad.append((r.status, r.url)) if r.status >= 400 else None)
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     page.on("request", lambda r: polls.append(time.monotonic()) if "/api/calibration/overview" in r.url else None)
-    _tap(page, "#card-calibration > summary")
+    tap(page, "#card-calibration > summary")
     page.wait_for_timeout(4600)  # open: it polls every 2 s
     assert bad == [] and errors == [], (bad, errors)
     assert len(polls) >= 3 and all(1.5 < b - a < 2.8 for a, b in zip(polls, polls[1:])), polls
