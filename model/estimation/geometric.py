@@ -351,13 +351,12 @@ class FineResiduals:
 
 PRECISE_REANCHOR_PX = 0.15
 """A precise measurement is made again at the solution until the model moved less than this [px]."""
-TRACKED_REANCHOR_PX = 0.6
-"""The same for a tracked frame (its start the last frame's solution): each precise
-measurement is a fresh draw of the pixels' noise (its profiles sampled where the anchor's
-nodes fall), so anchors a few tenths of a pixel apart give solutions that differ by that
-noise (0.1 to 0.3 px at the worst node, 0.01 to 0.03 deg) and re-measuring below it only
-draws again: a static robot's tracked frames took 1 to 5 anchors, 2.8 on average. Beyond
-0.6 px the window and the anchored lines do move the result."""
+TRACKED_REANCHOR_PX = 0.15
+"""The same for a tracked frame. Each precise measurement is a fresh draw of the pixels' noise,
+so a looser 0.6 px took a static robot's frames from 2.8 anchors to 1.1 (about 20 ms a frame)
+but made the result depend on the frame's start by up to 0.11 sd: a recording re-estimated
+offline (another start, JPEG frames) then left the live estimates by more than the 0.1 sd it
+must hold (tests/app/dashboard/test_recordings.py). Kept equal to the single estimate's."""
 PRECISE_EVERY = 3
 """In a precise measurement, one node in this many has its profile fitted; the others take
 the cheap edges' offsets corrected by the fitted nodes' (the edges' bias is the shading's: it
