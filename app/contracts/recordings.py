@@ -14,6 +14,10 @@ RecordingStatus = Literal["recording", "done", "interrupted", "removed"]
 RECORDING_MAX_S = 3600.0
 DEFAULT_MAX_BYTES = 4 * 1024**3
 MIN_BYTES = 1024 * 1024
+DEFAULT_JPEG_QUALITY = 97
+"""Frames as JPEG at 97: a frame's compression moves an offline estimate of it by at most
+0.06 sigma from the live one (quality 90: 0.10, the target's limit; PNG: none, bit for bit),
+for about 0.2 MB a full-resolution frame (quality 90: 0.1 MB) at the same encoding time."""
 
 
 class RecordingCreate(Strict):
@@ -23,11 +27,11 @@ class RecordingCreate(Strict):
     max_bytes: Annotated[int, BeforeValidator(integral), StrictTypes()] = Field(
         DEFAULT_MAX_BYTES, ge=MIN_BYTES, le=1024**4, description="the recording ends before the file grows past this "
                                                                  "[bytes]")
-    image_encoding: ImageEncoding = Field("jpeg", description="camera frames as JPEG (about 12 ms and 120 kB a "
-                                                               "full-resolution frame) or lossless PNG (about "
+    image_encoding: ImageEncoding = Field("jpeg", description="camera frames as JPEG (about 12 ms and 200 kB a "
+                                                               "full-resolution frame at quality 97) or lossless PNG (about "
                                                                "170 ms and 1.6 MB: frames drop at camera rate)")
     jpeg_quality: Annotated[int, BeforeValidator(integral), StrictTypes()] = Field(
-        90, ge=50, le=100, description="JPEG quality (image_encoding jpeg)")
+        DEFAULT_JPEG_QUALITY, ge=50, le=100, description="JPEG quality (image_encoding jpeg)")
     frame_rate_hz: float = Field(3.0, ge=0, le=30, description="full-resolution frames are taken at least this "
                                                                "often while nothing else takes them (a tracking run "
                                                                "takes them at camera rate); 0: only those")

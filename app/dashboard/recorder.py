@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from app.contracts.recordings import RecordingCreate, RecordingPublic
+from app.contracts.recordings import DEFAULT_JPEG_QUALITY, RecordingCreate, RecordingPublic
 from app.recording import messages as M
 from app.recording import topics as T
 from app.recording.container import McapFile
@@ -321,7 +321,7 @@ class RecorderService:
             return
         truth = self.truth() if self.truth is not None else None
         active = self._active
-        encoding, quality = (active.encoding, active.quality) if active is not None else ("jpeg", 90)
+        encoding, quality = (active.encoding, active.quality) if active is not None else ("jpeg", DEFAULT_JPEG_QUALITY)
         n = self._capture_n
         self._capture_n += 1
         t = M.ns(capture.time)
@@ -429,7 +429,7 @@ class RecorderService:
         names = [c.name for c in self.hub.setup.cameras] if cap is not None else []
         t_unix = cap.time if cap is not None else ref.captured_at
         active = self._active
-        encoding, quality = (active.encoding, active.quality) if active is not None else ("jpeg", 90)
+        encoding, quality = (active.encoding, active.quality) if active is not None else ("jpeg", DEFAULT_JPEG_QUALITY)
         doc = {"run_id": ref.run_id, "captured_at": float(ref.captured_at), "q_rad": [float(x) for x in ref.q],
                "q_at_capture_rad": [float(x) for x in ref.q_at_capture], "method": ref.method or "geom-lm",
                "cameras": names, "load_warning": ref.load_warning}

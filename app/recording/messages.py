@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from app.contracts.recordings import DEFAULT_JPEG_QUALITY
+
 from . import topics as T
 
 PNG_LEVEL = 1
@@ -59,7 +61,7 @@ def _color(rgba):
 
 
 # --- images -------------------------------------------------------------------------------
-def encode_image(image: np.ndarray, encoding: str, jpeg_quality: int = 90) -> bytes:
+def encode_image(image: np.ndarray, encoding: str, jpeg_quality: int = DEFAULT_JPEG_QUALITY) -> bytes:
     """An 8-bit image as JPEG or PNG bytes."""
     if encoding == "jpeg":
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])

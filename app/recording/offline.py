@@ -1,10 +1,12 @@
 """The estimation run again over a recording's frames, offline (``trirod estimate --recording``).
 
-Every capture of the file goes through the estimator as it went live: joints by a
-:class:`model.estimation.JointTracker` started at the first capture's servo joints, each
-frame's fit from the joints the servos read during its exposure (recorded with the frames);
-tared forces by a :class:`model.estimation.ForceTracker` on the unloaded reference the file
-holds (its frames estimated again first, from the joints its live estimate started at). The
+Every capture of the file goes through the estimator as it went live: each live tracking run's
+captures by a tracker of its own (a :class:`model.estimation.JointTracker` started at the
+run's first servo joints, each frame's fit from the joints the servos read during its exposure,
+recorded with the frames; tared forces by a :class:`model.estimation.ForceTracker` on the
+unloaded reference the file holds, its frames estimated again first from the joints its live
+estimate started at), a single estimate's capture by a single estimate, and the captures no
+live run estimated by one more tracker. The
 next frame set is decoded in another thread while the estimator works (both release the GIL).
 A twin's recording holds the truth of each capture: :func:`score` compares.
 """
@@ -55,16 +57,61 @@ def _references(path, cameras, config, method, options) -> list[tuple[float, Any
     return out
 
 
+@dataclass(eq=False)
+class _LiveRun:
+    """A live estimation run as the file holds it: its estimates' capture times and whether it
+    tracked (one tracker for the whole run, as live)."""
+
+    tracked: bool
+    first: float
+    last: float
+    tracker: Any = None
+
+
+def _live_runs(path, kind: str) -> tuple[dict[float, str], dict[str, _LiveRun]]:
+    """(capture time -> run id of its live estimate, run id -> the run) of ``kind``'s estimates."""
+    by_capture: dict[float, str] = {}
+    runs: dict[str, _LiveRun] = {}
+    for _, doc in R.read_json(path, [T.estimate_topic(kind)])[T.estimate_topic(kind)]:
+        run_id, t = doc.get("run_id"), doc.get("captured_at")
+        if run_id is None or t is None:
+            continue
+        by_capture[round(float(t), 6)] = run_id
+        run = runs.get(run_id)
+        if run is None:
+            runs[run_id] = _LiveRun(doc.get("tracking") is not None, float(t), float(t))
+        else:
+            run.first, run.last = min(run.first, float(t)), max(run.last, float(t))
+    return by_capture, runs
+
+
+def _spanning(runs: dict[str, _LiveRun], t: float) -> _LiveRun | None:
+    """The tracked live run whose estimates span ``t`` (a capture it skipped while busy)."""
+    for run in runs.values():
+        if run.tracked and run.first - 1e-6 <= t <= run.last + 1e-6:
+            return run
+    return None
+
+
 def reestimate(path: str | Path, kind: str, *, method: str, cameras, config, options=None, z_only: bool = False,
                progress: Callable[[int], None] | None = None) -> Iterator[OfflineEstimate]:
-    """The estimates of every capture of ``path`` in order (``kind`` 'joints' or 'force')."""
-    from model.estimation import ForceTracker, JointTracker
+    """The estimates of every capture of ``path`` in order (``kind`` 'joints' or 'force').
+
+    The file's live runs are followed as they went: a capture a tracking run estimated is
+    estimated again by that run's own tracker (started at the run's first capture), a capture
+    of a single estimate by a single estimate, a capture a tracking run skipped while busy from
+    that run's state without entering its history (so the run's later frames start where they
+    started live), and the captures outside every run by one tracker of their own. A tracker's
+    state (its last estimate, its blur, its servo offset) shapes each next fit to a few hundredths
+    of a sigma, so the same history is what makes the offline estimates the live ones."""
+    from model.estimation import ForceTracker, JointTracker, estimate_force, estimate_joints
 
     names = [c.name for c in cameras]
     refs = _references(path, cameras, config, method, options) if kind == "force" else []
     if kind == "force" and not refs:
         raise InvalidRequest(f"{path}: no unloaded reference with its frames ({T.REFERENCE}): a tared force is "
                              "measured against one (set it while recording, or before)")
+    by_capture, runs = _live_runs(path, kind)
     sets = R.frame_sets(path)
     pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="trirod-decode")
 
@@ -76,30 +123,47 @@ def reestimate(path: str | Path, kind: str, *, method: str, cameras, config, opt
         fs = next(sets, None)
         return None if fs is None else pool.submit(decoded, fs)
 
-    tracker = None
-    tracker_ref = None
+    def joint_tracker(q_measured):
+        return JointTracker(cameras, config, q0=q_measured, method=method, options=options)
+
+    def force_tracker(ref):
+        return ForceTracker(cameras, config, ref[1], method=method, z_only=z_only, options=options)
+
+    outside = _LiveRun(True, -np.inf, np.inf)  # the captures no live run estimated
     try:
         job = next_job()
         n = 0
         while job is not None:
             fs, images, decode_s = job.result()
             job = next_job()  # the next set decodes while this one is fitted
-            q_measured = fs.record.get("q_measured_rad")
+            raw = fs.record.get("q_measured_rad")
+            q_measured = None if raw is None else np.asarray(raw, dtype=float)
             context = {"captured_at": fs.time}
+            run_id = by_capture.get(round(fs.time, 6))
+            run = runs[run_id] if run_id is not None else _spanning(runs, fs.time)
+            joined = run is not None and run_id is not None  # this capture is part of the run's history
+            run = run if run is not None else outside
             if kind == "joints":
-                if tracker is None:
-                    tracker = JointTracker(cameras, config, q0=None if q_measured is None else np.asarray(q_measured),
-                                           method=method, options=options)
-                est = tracker.update(images, measured=None if q_measured is None else np.asarray(q_measured))
+                if not run.tracked:
+                    est = estimate_joints(images, cameras, config, q0=q_measured, method=method, options=options)
+                else:
+                    if run.tracker is None:
+                        run.tracker = joint_tracker(q_measured)
+                    tracker = run.tracker if (joined or run is outside) else run.tracker.fork()
+                    est = tracker.update(images, measured=q_measured)
                 record = Estimate.from_joints(est, **context)
             else:
                 ref = _latest(refs, fs.time)
                 if ref is None:
                     continue  # frames before the first reference: nothing to tare them on
-                if tracker is None or tracker_ref is not ref:
-                    tracker = ForceTracker(cameras, config, ref[1], method=method, z_only=z_only, options=options)
-                    tracker_ref = ref
-                est = tracker.update(images)
+                if not run.tracked:
+                    est = estimate_force(images, cameras, config, ref[1].q, method=method, z_only=z_only,
+                                         reference=ref[1], options=options)
+                else:
+                    if run.tracker is None or run.tracker.reference is not ref[1]:
+                        run.tracker = force_tracker(ref)
+                    tracker = run.tracker if (joined or run is outside) else run.tracker.fork()
+                    est = tracker.update(images)
                 record = Estimate.from_force(est, z_only=z_only, reference_run_id=ref[2]["run_id"], **context)
             yield OfflineEstimate(int(fs.record["capture"]), fs.time, record, fs.truth, decode_s)
             n += 1

@@ -12,6 +12,7 @@ All functions are pure (arrays in, frozen dataclasses out); long calls accept
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -260,6 +261,13 @@ class JointTracker:
             return None
         return tuple(float(v) for v in np.median(np.asarray(rows, float), axis=0))
 
+    def fork(self) -> JointTracker:
+        """A copy that updates on its own: this tracker's state stays as it is (a frame
+        estimated from the tracker's state without becoming part of its history)."""
+        other = copy.copy(self)
+        other._blurs = list(self._blurs)
+        return other
+
     def update(self, images, *, measured=None, progress=None, should_stop=None) -> JointEstimate:
         """Estimate the joints in a new frame; the state advances only on a reliable estimate.
 
@@ -360,6 +368,10 @@ class ForceTracker:
         self.frames = 0
         self.photometric_frames = 0
         """Frames estimated by the photometric path alone."""
+
+    def fork(self) -> ForceTracker:
+        """A copy that updates on its own: this tracker's state stays as it is."""
+        return copy.copy(self)
 
     def update(self, images, *, progress=None, should_stop=None) -> ForceEstimate:
         """The tared force in a new frame."""

@@ -125,6 +125,30 @@ def test_offline_estimation_equals_the_live_estimates_within_a_tenth_of_a_sigma(
     assert summary["truth"]["mean_abs_deg"] == pytest.approx(np.mean(err), abs=1e-3) and np.mean(err) < 2.0
 
 
+def test_a_lossless_recording_is_estimated_again_offline_bit_for_bit(tmp_path, capsys):
+    """PNG frames are the live frames: each tracked capture, estimated again by its run's own
+    tracker with the same history, is the live estimate to the last bit (JPEG's compression is
+    the only difference left above)."""
+    for client in client_for(make_settings(tmp_path)):
+        rec = client.post("/api/recordings", json={"image_encoding": "png", "frame_rate_hz": 0}).json()
+        run = client.post("/api/estimations", json={"kind": "joints",
+                                                    "options": {"track": True, "duration_s": 1.0}}).json()
+        assert wait_run(client, run["id"], 120)["status"] == "done"
+        final = client.delete(f"/api/recordings/{rec['id']}").json()
+    assert final["dropped"] == {}
+    path = tmp_path / "recordings" / final["file"]
+    out = tmp_path / "joints.mcap"
+    assert cli_main(["estimate", "joints", "--recording", str(path), "-o", str(out), "--json"]) == 0
+    capsys.readouterr()
+    live = {round(d["captured_at"], 6): d for _, d in R.read_json(path, [T.ESTIMATE_JOINTS])[T.ESTIMATE_JOINTS]}
+    offline = [d for _, d in R.read_json(out, [T.ESTIMATE_JOINTS])[T.ESTIMATE_JOINTS]]
+    by_time = {round(d["captured_at"], 6): d for d in offline}
+    assert len(live) >= 3 and set(live) <= set(by_time)  # every live estimate's frames are in the file
+    for t, e in live.items():
+        d = by_time[t]
+        assert d["q_rad"] == e["q_rad"] and d["q_std_rad"] == e["q_std_rad"] and d["tracking"] == e["tracking"]
+
+
 def test_offline_tared_forces_equal_the_live_ones_within_a_tenth_of_a_sigma(recorded, tmp_path, capsys):
     path = recorded["path"]
     out = tmp_path / "force.mcap"
