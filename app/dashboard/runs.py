@@ -335,9 +335,13 @@ class RunService:
             ok = result is not None and result.converged
             why = "" if ok else ("no estimate" if result is None else
                                  result.message if result.message not in ("", "ok") else "the estimator did not converge")
-            self._save(job, status="done" if ok else "failed", phase="finished", timings=RunTimings(**timings),
-                       finished_at=time.time(), message=why)
-            self._after(job, outcome, capture)
+            # the reference is in place before the run says it is done (a client that polls the
+            # run and then starts a tared force finds it)
+            final = {"status": "done" if ok else "failed", "message": why}
+            reference = self._after(job, outcome, capture, final) if ok else None
+            self._save(job, phase="finished", timings=RunTimings(**timings), finished_at=time.time(), **final)
+            if reference is not None:
+                self._warm_reference(job, reference)
         finally:
             if pending is not None:
                 pending.cancel()
@@ -503,32 +507,38 @@ class RunService:
         if not job.run.options.track:  # a tracking run's next capture is the next preview (with this estimate)
             self.previews.refresh()
 
-    def _after(self, job: _Job, outcome: estimators.EstimateOutcome | None, capture: Capture | None = None) -> None:
-        """A finished run's consequences: a joints run asked for may become the reference."""
+    def _after(self, job: _Job, outcome: estimators.EstimateOutcome | None, capture: Capture | None,
+               final: dict) -> Reference | None:
+        """A finished run's consequences, before it is saved as finished: a joints run asked for
+        may become the reference (returned); ``final`` (its status and message) says what came of it."""
         run = job.run
-        if run.kind != "joints" or not run.options.set_reference or run.status != "done" or outcome is None:
-            return
+        if run.kind != "joints" or not run.options.set_reference or outcome is None:
+            return None
         view = self._part.joints
         if view is None or view.record.run_id != run.id:
-            return
+            return None
         load = self.hub.motion.sim_force
         known = float(np.linalg.norm(load)) if load is not None else 0.0
         hung = (f"a load of {known:.3f} N hung on the simulated sphere when this reference was taken"
                 if known > LOADED_REFERENCE_N else "")
         if not view.record.reliable:
-            self._save(job, status="failed", message="not set as the unloaded reference: the estimate is unreliable "
-                       f"({view.record.message})" + (f"; {hung}" if hung else "; is a load hanging?"))
-            return
+            final.update(status="failed", message="not set as the unloaded reference: the estimate is unreliable "
+                         f"({view.record.message})" + (f"; {hung}" if hung else "; is a load hanging?"))
+            return None
         model_est = outcome.model_estimate
         warning = f"{hung}: tared forces are measured from a loaded shape" if hung else ""
         ref = Reference(run.id, view.record.captured_at or time.time(), ro(view.record.q()), view.q_at_capture,
                         warning, model_est, self.hub.setup.version, capture=capture, method=run.method)
         self._publish(reference=ref)
         if warning:
-            self._save(job, message=f"reference set, but: {warning}")
+            final["message"] = f"reference set, but: {warning}"
         if capture is not None:  # kept for a restart, off this thread (compressing its frames takes a while)
             self._keeper.submit(self._keep_reference, ref, run.method, capture, setup_fingerprint(self.hub.setup))
-        setup = self.hub.setup
+        return ref
+
+    def _warm_reference(self, job: _Job, ref: Reference) -> None:
+        """The new reference's precomputations, once its run is finished."""
+        run, setup, model_est = job.run, self.hub.setup, ref.estimate
         if self._warm and isinstance(model_est, JointEstimate):  # the first tared force then costs what the next ones do
             try:
                 warm_reference(model_est, setup.cameras, setup.config,
