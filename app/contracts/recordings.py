@@ -14,10 +14,11 @@ RecordingStatus = Literal["recording", "done", "interrupted", "removed"]
 RECORDING_MAX_S = 3600.0
 DEFAULT_MAX_BYTES = 4 * 1024**3
 MIN_BYTES = 1024 * 1024
-DEFAULT_JPEG_QUALITY = 97
-"""Frames as JPEG at 97: a frame's compression moves an offline estimate of it by at most
-0.06 sigma from the live one (quality 90: 0.10, the target's limit; PNG: none, bit for bit),
-for about 0.2 MB a full-resolution frame (quality 90: 0.1 MB) at the same encoding time."""
+DEFAULT_JPEG_QUALITY = 95
+"""Frames as JPEG at 95: a frame's compression moves an offline estimate of it by at most
+about 0.06 sigma from the live one (quality 90: 0.08 to 0.10, the target's limit; PNG: none,
+bit for bit), for about 320 kB and 9 ms a full-resolution twin frame (quality 90: 120 kB and
+7 ms; the sensor noise is what the extra bytes keep)."""
 
 
 class RecordingCreate(Strict):
@@ -27,8 +28,8 @@ class RecordingCreate(Strict):
     max_bytes: Annotated[int, BeforeValidator(integral), StrictTypes()] = Field(
         DEFAULT_MAX_BYTES, ge=MIN_BYTES, le=1024**4, description="the recording ends before the file grows past this "
                                                                  "[bytes]")
-    image_encoding: ImageEncoding = Field("jpeg", description="camera frames as JPEG (about 12 ms and 200 kB a "
-                                                               "full-resolution frame at quality 97) or lossless PNG (about "
+    image_encoding: ImageEncoding = Field("jpeg", description="camera frames as JPEG (about 9 ms and 320 kB a "
+                                                               "full-resolution frame at quality 95) or lossless PNG (about "
                                                                "170 ms and 1.6 MB: frames drop at camera rate)")
     jpeg_quality: Annotated[int, BeforeValidator(integral), StrictTypes()] = Field(
         DEFAULT_JPEG_QUALITY, ge=50, le=100, description="JPEG quality (image_encoding jpeg)")
