@@ -351,13 +351,12 @@ class FineResiduals:
 
 PRECISE_REANCHOR_PX = 0.15
 """A precise measurement is made again at the solution until the model moved less than this [px]."""
-TRACKED_REANCHOR_PX = 0.3
-"""The same for a tracked frame. Each precise measurement is a fresh draw of the pixels' noise:
-0.3 px takes a static robot's tracked frame from 112 to 72 ms (fewer anchors) with the same
-estimates to 0.02 sd and the same error against the twin's truth (0.051 deg). It makes the
-result lean a little more on the frame's pixels: a recording's JPEG frames (quality 95)
-re-estimated offline leave the live estimates by up to 0.074 sd (0.063 at 0.15 px, 0.093 at
-0.6 px; the target and tests/app/dashboard/test_recordings.py hold 0.1)."""
+TRACKED_REANCHOR_PX = 0.15
+"""The same for a tracked frame. Each precise measurement is a fresh draw of the pixels' noise,
+so a looser 0.6 px took a static robot's frames from 2.8 anchors to 1.1 (about 20 ms a frame)
+but made the result depend on the frame's start by up to 0.11 sd: a recording re-estimated
+offline (another start, JPEG frames) then left the live estimates by more than the 0.1 sd it
+must hold (tests/app/dashboard/test_recordings.py). Kept equal to the single estimate's."""
 PRECISE_EVERY = 3
 """In a precise measurement, one node in this many has its profile fitted; the others take
 the cheap edges' offsets corrected by the fitted nodes' (the edges' bias is the shading's: it
