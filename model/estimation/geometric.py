@@ -353,10 +353,12 @@ PRECISE_REANCHOR_PX = 0.15
 """A precise measurement is made again at the solution until the model moved less than this [px]."""
 TRACKED_REANCHOR_PX = 0.15
 """The same for a tracked frame. Each precise measurement is a fresh draw of the pixels' noise,
-so a looser 0.6 px took a static robot's frames from 2.8 anchors to 1.1 (about 20 ms a frame)
-but made the result depend on the frame's start by up to 0.11 sd: a recording re-estimated
-offline (another start, JPEG frames) then left the live estimates by more than the 0.1 sd it
-must hold (tests/app/dashboard/test_recordings.py). Kept equal to the single estimate's."""
+so a looser rule is faster but makes a tracked result lean more on where its frame started:
+0.3 px took a static robot's tracked frame from 112 to 72 ms (quiet, in process) with the same
+estimates to 0.02 sd, but a recording that starts inside a tracking run (its offline tracker
+has not seen the run's earlier frames) was then re-estimated 0.17 sd from the live estimates,
+against 0.08 sd at 0.15 px and the 0.1 sd a recording must hold (``trirod bench recording``,
+tests/app/dashboard/test_recordings.py). Kept equal to the single estimate's."""
 PRECISE_EVERY = 3
 """In a precise measurement, one node in this many has its profile fitted; the others take
 the cheap edges' offsets corrected by the fitted nodes' (the edges' bias is the shading's: it
