@@ -428,8 +428,11 @@ class RecorderService:
         cap = ref.capture
         names = [c.name for c in self.hub.setup.cameras] if cap is not None else []
         t_unix = cap.time if cap is not None else ref.captured_at
-        active = self._active
-        encoding, quality = (active.encoding, active.quality) if active is not None else ("jpeg", DEFAULT_JPEG_QUALITY)
+        # lossless whatever the recording's frames: the reference is the other half of every tared
+        # force, and as one JPEG set its compression noise entered every force estimated again
+        # offline (0.06 to 0.10 sd from the live ones; 0.02 from a PNG set, which costs about
+        # 0.3 s of the writer's time, once)
+        encoding, quality = "png", DEFAULT_JPEG_QUALITY
         doc = {"run_id": ref.run_id, "captured_at": float(ref.captured_at), "q_rad": [float(x) for x in ref.q],
                "q_at_capture_rad": [float(x) for x in ref.q_at_capture], "method": ref.method or "geom-lm",
                "cameras": names, "load_warning": ref.load_warning}

@@ -57,7 +57,7 @@ def calibration_topic(camera: str) -> str:
 
 
 def reference_image_topic(camera: str) -> str:
-    """The unloaded reference's frames (tared forces are measured against them)."""
+    """The unloaded reference's frames (tared forces are measured against them), always PNG."""
     return f"/reference/{camera}/image"
 
 
