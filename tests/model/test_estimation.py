@@ -207,6 +207,26 @@ def test_the_tracker_follows_a_trajectory(nominal):
     assert tracker.frames == 3 and tracker.velocity is not None
 
 
+def test_a_forked_tracker_estimates_a_frame_and_leaves_the_tracker_as_it_was(nominal):
+    """What a recording's offline re-estimation does with a frame the live run skipped: the fork
+    estimates it from the run's state, and the run's next frame is estimated exactly as if the
+    skipped frame had never been seen."""
+    twin = nominal[0]
+    path = [Q + np.radians([0.5, -0.4, 0.3]) * k for k in range(4)]
+    frames = [twin_images(twin, q, rng=80 + k) for k, q in enumerate(path)]
+    plain = JointTracker(twin.nominal_cameras, DEFAULT_CONFIG, q0=Q)
+    forked = JointTracker(twin.nominal_cameras, DEFAULT_CONFIG, q0=Q)
+    for images in frames[:2]:
+        plain.update(images)
+        forked.update(images)
+    side = forked.fork()
+    skipped = side.update(frames[2])
+    assert skipped.reliable and np.max(np.abs(np.degrees(skipped.q - path[2]))) < 0.4
+    assert side.frames == 3 and forked.frames == 2 and len(forked._blurs) == 2
+    a, b = plain.update(frames[3]), forked.update(frames[3])
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.std, b.std)
+
+
 def test_a_tracker_given_the_servos_joints_starts_from_them_plus_the_last_offset(nominal):
     """The servos' readings (whole ticks, off by their zero offsets) tell how far the joints
     moved: each frame after the first starts from them plus the offset vision found, and fits
