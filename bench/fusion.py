@@ -55,6 +55,7 @@ import cv2
 import numpy as np
 
 from bench.common import machine_info, summary
+from hardware.virtual_clock import VirtualClock
 from model import DEFAULT_CONFIG
 from model.estimation import estimate_force, estimate_joints
 from model.fusion import ForcePublisher, FusionOptions
@@ -74,17 +75,6 @@ ROOT = Path(__file__).resolve().parents[1]
 CASES = ("protocol", "dashboard")
 """``protocol``: the paper's loads, the trajectories, occlusion and the stream (in process, a
 virtual clock); ``dashboard``: the fused band against the truth through ``trirod serve``."""
-
-
-class VirtualClock:
-    def __init__(self, t: float = 1000.0) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, dt: float) -> None:
-        self.t += max(0.0, dt)
 
 
 @dataclass
@@ -553,7 +543,7 @@ def run_protocol(args) -> dict[str, Any]:
         print(msg, file=sys.stderr, flush=True)
 
     t_start = time.perf_counter()
-    clock = VirtualClock()
+    clock = VirtualClock(1000.0)
     robot = make_simulated_robot(DEFAULT_CONFIG, cameras=False, twin_seed=seed, clock=clock, safe_region=None)
     try:
         t0 = time.perf_counter()

@@ -283,7 +283,7 @@ def make_simulated_robot(config: Any = None, *, transport: str = "inprocess", ca
       friction, torque constant, current offset); False: all nominal.
     - ``start``: run the safe start (limits written, torque on holding ``q0``).
     - ``clock``: in-process only, a time source for the simulator and the driver instead of
-      ``time.monotonic`` (e.g. a virtual clock that a benchmark advances; with it, answers come
+      ``time.monotonic`` (e.g. a :class:`~hardware.virtual_clock.VirtualClock` that a benchmark advances; with it, answers come
       at once, as with ``emulate_timing=False``).
     - ``scene``: what the cameras see: ``"clean"`` (the twin on black velvet) or ``"lab"`` (a
       lab's room: :mod:`model.imaging.lab`, drawn from ``twin_seed``, its light drifting).

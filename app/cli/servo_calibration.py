@@ -53,21 +53,11 @@ def _plan(args: argparse.Namespace):
     return CalibrationPlan(masses_kg=tuple(masses), **kw)
 
 
-class _VirtualClock:
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, dt: float) -> None:
-        self.t += max(0.0, dt)
-
-
 def _calibrate_servos(args: argparse.Namespace) -> int:
     import time
 
     from hardware import make_simulated_robot, open_robot
+    from hardware.virtual_clock import VirtualClock
     from hardware.servo_calibration import (
         operator_hanger,
         run_servo_calibration,
@@ -91,7 +81,7 @@ def _calibrate_servos(args: argparse.Namespace) -> int:
         hang = operator_hanger(ask)
         source = f"serial:{args.serial_port}"
     else:
-        vc = _VirtualClock()
+        vc = VirtualClock(1000.0)
         robot = make_simulated_robot(config, cameras=False, twin_seed=args.twin_seed, clock=vc, safe_region=None)
         clock, sleep = vc, vc.sleep
         hang = simulated_hanger(robot, config, settle=lambda: vc.sleep(0.2))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from hardware import make_simulated_robot
+from hardware.virtual_clock import VirtualClock
 from model import DEFAULT_CONFIG, solve
 from model.estimation.currents import force_from_torques, torque_force_map
 from model.servo import (
@@ -23,17 +24,9 @@ CHI2_3_999 = 16.27
 """99.9 % quantile of chi-square with 3 degrees of freedom."""
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.t = 50.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 @pytest.fixture(scope="module")
 def run():
-    clock = Clock()
+    clock = VirtualClock(50)
     robot = make_simulated_robot(cameras=False, clock=clock, safe_region=None, twin_seed=2)
     force = np.array([0.0, 0.0, -0.4])
     robot.simulator.set_load(tuple(force))

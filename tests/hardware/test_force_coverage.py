@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from hardware import make_simulated_robot
+from hardware.virtual_clock import VirtualClock
 from model import DEFAULT_CONFIG
 from model.estimation.results import ForceEstimate
 from model.fusion import ForcePublisher
@@ -25,14 +26,6 @@ DT = 0.01
 SPEED = math.radians(60.0)  # the dashboard's setpoint speed
 VISION_PERIOD = 33  # ticks: 3 Hz
 LATENCY = 30  # ticks: 0.3 s
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 def _mismatch(q: np.ndarray) -> np.ndarray:
@@ -51,7 +44,7 @@ def _vision(rng, f_true: np.ndarray, q: np.ndarray, sd: float) -> ForceEstimate:
 def sequence():
     """(true force, message) at every tick of one seeded sequence, and which ticks had vision."""
     rng = np.random.default_rng(23)
-    clock = Clock()
+    clock = VirtualClock(1000)
     robot = make_simulated_robot(DEFAULT_CONFIG, cameras=False, clock=clock, safe_region=None)
     world = robot.simulator
     pub = ForcePublisher(DEFAULT_CONFIG)  # what the dashboard runs without --servo-calibration

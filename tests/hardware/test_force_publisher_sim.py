@@ -11,21 +11,14 @@ import jsonschema
 import numpy as np
 
 from hardware import make_simulated_robot
+from hardware.virtual_clock import VirtualClock
 from model import DEFAULT_CONFIG
 from model.estimation.results import ForceEstimate
 from model.fusion import FORCE_MESSAGE_SCHEMA, ForcePublisher
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.t = 20.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 def test_publisher_on_the_simulated_robot() -> None:
-    clock = Clock()
+    clock = VirtualClock(20)
     robot = make_simulated_robot(cameras=False, clock=clock, safe_region=None)
     pub = ForcePublisher(DEFAULT_CONFIG)
     pub_currents = ForcePublisher(DEFAULT_CONFIG, fuse_uncalibrated=True)

@@ -8,20 +8,13 @@ import numpy as np
 import pytest
 
 from hardware import make_simulated_robot
+from hardware.virtual_clock import VirtualClock
 from model.imaging import lab as lab_module
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 @pytest.fixture(scope="module")
 def lab_robot():
-    clock = Clock()
+    clock = VirtualClock(0)
     r = make_simulated_robot(twin_seed=3, q0=(0.1, 0.2, 0.05), scene="lab", clock=clock, emulate_timing=False)
     yield r, clock
     r.close()

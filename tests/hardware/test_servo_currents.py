@@ -9,21 +9,14 @@ import numpy as np
 
 from hardware.control_table import CURRENT_SCALE, VELOCITY_SCALE
 from hardware.sim_servo import SimulatedServo
+from hardware.virtual_clock import VirtualClock
 from model.servo import MotionMemory, ServoCalibration, ServoConstants, shaft_torques
 from model.servo.params import XM430_W210, draw_unit
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 def _run(unit, loads, goals, dt=0.01):
     """Drive one servo through goal ticks and load torques; yield (true load, reading)."""
-    clock = Clock()
+    clock = VirtualClock(0)
     servo = SimulatedServo(1, clock=clock, params=unit, seed=3)
     servo.write(64, bytes([1]))  # torque on
     servo.write(112, (60).to_bytes(4, "little"))  # profile velocity 60 x 0.229 rpm (1.4 rad/s)

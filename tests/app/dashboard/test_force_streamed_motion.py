@@ -24,6 +24,7 @@ import pytest
 from app.dashboard.devices import HardwareRobot
 from app.dashboard.force import ForceStream
 from hardware import make_simulated_robot
+from hardware.virtual_clock import VirtualClock
 from model import DEFAULT_CONFIG
 from model.servo import ServoCalibration, ServoConstants
 
@@ -31,20 +32,12 @@ DT = 0.01
 READ_AFTER = 0.002  # the goal's write, then the read: one bus transaction later
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 @pytest.fixture(scope="module")
 def messages():
     """(phase, true force, message) at every period of: a move home at the dashboard's 60 deg/s,
     a rest, 3 s of a teleoperation stream (a 1 Hz, 3 deg motion of the joints), a hold, and 3 s
     with 0.1 N hung (the teleop benchmark's first load), vision tracking off."""
-    clock = Clock()
+    clock = VirtualClock(1000)
     robot = make_simulated_robot(DEFAULT_CONFIG, cameras=False, clock=clock, safe_region=None, twin_seed=0)
     units = robot.simulator.simulator.servo_params
     calibration = ServoCalibration(tuple(ServoConstants.from_params(u, current_offset=u.current_offset,
