@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="end before the file grows past this [MB] (default: the server's, 4 GiB)")
     p.add_argument("--encoding", choices=("jpeg", "png"), default="jpeg", help="camera frames (default jpeg)")
     p.add_argument("--jpeg-quality", type=int, default=None, help=f"JPEG quality 50..100 (default {DEFAULT_JPEG_QUALITY}: "
-                        "offline estimates within 0.06 sigma of the live ones; png: the same bit for bit)")
+                        "offline estimates within about 0.06 to 0.08 sigma of the live ones; png: the same bit "
+                        "for bit)")
     p.add_argument("--token", default=None, help="the server's token (or $TRIROD_TOKEN)")
     p.add_argument("--keep-on-server", action=argparse.BooleanOptionalAction, default=True,
                    help="keep the file in the server's data directory too (default); --no-keep-on-server removes "

@@ -16,8 +16,8 @@ DEFAULT_MAX_BYTES = 4 * 1024**3
 MIN_BYTES = 1024 * 1024
 DEFAULT_JPEG_QUALITY = 95
 """Frames as JPEG at 95: a frame's compression moves an offline estimate of it by at most
-about 0.06 sigma from the live one (quality 90: 0.08 to 0.10, the target's limit; PNG: none,
-bit for bit), for about 320 kB and 9 ms a full-resolution twin frame (quality 90: 120 kB and
+about 0.06 sigma from the live one, 0.08 where the recording starts inside a tracking run
+(quality 90: 0.08 to 0.10, the target's limit; PNG: none, bit for bit), for about 320 kB and 9 ms a full-resolution twin frame (quality 90: 120 kB and
 7 ms; the sensor noise is what the extra bytes keep)."""
 
 

@@ -432,7 +432,6 @@ class RecorderService:
         # force, and as one JPEG set its compression noise entered every force estimated again
         # offline (0.06 to 0.10 sd from the live ones; 0.02 from a PNG set, which costs about
         # 0.3 s of the writer's time, once)
-        encoding, quality = "png", DEFAULT_JPEG_QUALITY
         doc = {"run_id": ref.run_id, "captured_at": float(ref.captured_at), "q_rad": [float(x) for x in ref.q],
                "q_at_capture_rad": [float(x) for x in ref.q_at_capture], "method": ref.method or "geom-lm",
                "cameras": names, "load_warning": ref.load_warning}
@@ -441,8 +440,8 @@ class RecorderService:
         def build() -> list[tuple[str, int, bytes]]:
             out = [(T.REFERENCE, t, T.json_bytes(doc))]
             for name, img in zip(names, cap.images if cap is not None else ()):
-                data = M.encode_image(img, encoding, quality)
-                out.append((T.reference_image_topic(name), t, M.image_message(name, data, t_unix, encoding)))
+                data = M.encode_image(img, "png")
+                out.append((T.reference_image_topic(name), t, M.image_message(name, data, t_unix, "png")))
             return out
 
         self.writer.offer("reference", build, frame=True)
