@@ -219,10 +219,18 @@ class ServoArray:
         self.last_goal = state.q.copy()
         self._last_goal_time = None
 
+    @property
+    def profile_acceleration(self) -> float:
+        """The Profile Acceleration the servos follow [rad/s^2]: the stream's or the goals'."""
+        return self._profile_acceleration(self.streaming)
+
+    def _profile_acceleration(self, streaming: bool) -> float:
+        return self.limits.stream_acceleration if streaming else self.limits.max_acceleration
+
     def set_streaming(self, on: bool) -> None:
         """Profile Acceleration for a stream of setpoints (``SafetyLimits.stream_acceleration``)
         or back to the goals' (``max_acceleration``); a RAM item, written with torque on."""
-        a = self.limits.stream_acceleration if on else self.limits.max_acceleration
+        a = self._profile_acceleration(bool(on))
         counts = max(1, math.ceil(a / ACCELERATION_SCALE))
         with self._lock:
             self._require_running()

@@ -47,12 +47,7 @@ class HardwareRobot:
                             current=np.asarray(j.current, dtype=float),
                             temperature=np.asarray(j.temperature, dtype=float), timestamp=float(j.timestamp),
                             stopped=bool(st.stopped), stop_reason=st.stop_reason,
-                            profile_acceleration=self._profile_acceleration())
-
-    def _profile_acceleration(self) -> float:
-        """The Profile Acceleration the servo layer set: the stream's or the goals' [rad/s^2]."""
-        servos = self.robot.servos
-        return float(servos.limits.stream_acceleration if servos.streaming else servos.limits.max_acceleration)
+                            profile_acceleration=float(self.robot.servos.profile_acceleration))
 
     def send_goal(self, q: np.ndarray) -> None:
         self.robot.set_goal(np.asarray(q, dtype=float))
