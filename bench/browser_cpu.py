@@ -8,7 +8,7 @@ Threads are grouped by name (the renderer's main thread runs the page *and* the 
 previews worker or viser's message decoder), and the 3-D view's animation frames are counted
 in the iframe (those in which WebGL drew, :file:`bench/browser_probe.js`). Gives the page's tracking rate too.
 
-Run: ``python -m bench.browser_cpu [--window 8] [--init-js FILE]``; ``--init-js`` adds a script
+Run: ``trirod bench browser_cpu``, or ``python -m bench.browser_cpu [--window 8] [--init-js FILE]``; ``--init-js`` adds a script
 to every frame before the page's own (e.g. to set ``window.__trirodRender`` options of
 :file:`static/viser_render.js`). Prints JSON. Linux only (reads /proc).
 """
@@ -26,7 +26,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from .dashboard import _WATCH_JS, PROBE_JS, _request, launch_tablet, start_server
+from .dashboard import _WATCH_JS, PROBE_JS, launch_tablet, start_server
 
 _TICK = os.sysconf("SC_CLK_TCK")
 
@@ -133,30 +133,35 @@ def measure(window_s: float = 8.0, init_js: str | None = None) -> dict[str, Any]
                                   "estimates_per_s": (n1 - n0) / (t1 - t0)}
 
                 window("idle")
-                _request(server.port, "PUT", "/api/simulation/load", {"force_n": [0.0, 0.0, 0.0]})
+                server.request("PUT", "/api/simulation/load", {"force_n": [0.0, 0.0, 0.0]})
                 page.locator("#btn-set-ref").tap()
                 deadline = time.monotonic() + 30
-                while _request(server.port, "GET", "/api/state")[1]["reference"] is None:
+                while server.request("GET", "/api/state")[1]["reference"] is None:
                     if time.monotonic() > deadline:
                         raise RuntimeError("no reference within 30 s")
                     time.sleep(0.2)
-                while _request(server.port, "GET", "/api/state")[1]["active_run"] is not None:
+                while server.request("GET", "/api/state")[1]["active_run"] is not None:
                     time.sleep(0.2)
-                _request(server.port, "PUT", "/api/simulation/load", {"force_n": [0.0, 0.0, -0.3]})
+                server.request("PUT", "/api/simulation/load", {"force_n": [0.0, 0.0, -0.3]})
                 page.locator("#track").check()
                 page.locator("#btn-est-force").tap()
                 page.wait_for_timeout(2500)
                 window("tracking")
-                run = _request(server.port, "GET", "/api/state")[1]["active_run"]
+                run = server.request("GET", "/api/state")[1]["active_run"]
                 out["tracking"]["server_rate_hz"] = None if run is None else run["rate_hz"]
                 if run is not None:
-                    _request(server.port, "DELETE", f"/api/estimations/{run['id']}")
+                    server.request("DELETE", f"/api/estimations/{run['id']}")
             finally:
                 ctx.close()
     finally:
         shutil.rmtree(profile, ignore_errors=True)
         server.close()
     return out
+
+
+def run(args) -> dict[str, Any]:
+    """``trirod bench browser_cpu``: one window of 8 s (``--quick``: 4 s)."""
+    return measure(4.0 if getattr(args, "quick", False) else 8.0)
 
 
 def main() -> None:

@@ -363,7 +363,7 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
     """The fused 2-sigma band against the true force through ``trirod serve`` (see the module)."""
     from websockets.sync.client import connect
 
-    from bench.dashboard import _request, start_server
+    from bench.dashboard import start_server
 
     rng = np.random.default_rng([seed, 23])
     server = start_server(int(os.environ.get("TRIROD_BENCH_PORT", "0")) or None)  # default: any free port
@@ -382,13 +382,13 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
     loads: list[tuple[float, float, np.ndarray]] = []  # (request sent, answered, force) [Unix s]
     moves = refused = 0
     try:
-        _, sim = _request(server.port, "GET", "/api/simulation")
+        _, sim = server.request("GET", "/api/simulation")
         loads.append((0.0, 0.0, np.asarray(sim["force_n"], float)))
         thread = threading.Thread(target=reader, daemon=True)
         thread.start()
 
         def track(tare: bool) -> str:
-            code, run_ = _request(server.port, "POST", "/api/estimations",
+            code, run_ = server.request("POST", "/api/estimations",
                                   {"kind": "force", "options": {"track": True, "tare": tare, "duration_s": 3600}})
             if code != 201:
                 raise RuntimeError(f"a force tracking run was refused ({code}): {run_}")
@@ -396,7 +396,7 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
 
         def set_load(f) -> None:
             t0 = time.time()
-            code, body = _request(server.port, "PUT", "/api/simulation/load", {"force_n": [float(v) for v in f]})
+            code, body = server.request("PUT", "/api/simulation/load", {"force_n": [float(v) for v in f]})
             if code == 200:
                 loads.append((t0, time.time(), np.asarray(body["force_n"], float)))
 
@@ -407,7 +407,7 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
         def wait_run(run_id_: str) -> dict:
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
-                _, r = _request(server.port, "GET", f"/api/estimations/{run_id_}")
+                _, r = server.request("GET", f"/api/estimations/{run_id_}")
                 if r["status"] in ("done", "failed", "cancelled", "interrupted"):
                     return r
                 time.sleep(0.2)
@@ -422,14 +422,14 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
         while time.monotonic() - t_start < untared_s:
             el = time.monotonic() - t_start
             if tracking and blind[0] <= el < blind[1]:
-                _request(server.port, "DELETE", f"/api/estimations/{run_id}")
+                server.request("DELETE", f"/api/estimations/{run_id}")
                 tracking = False
             elif not tracking and el >= blind[1]:
                 run_id, tracking = track(False), True
             event = rng.choice(["move", "rest", "load"], p=[0.45, 0.3, 0.25])
             if event == "move":
                 for _ in range(5):
-                    code, _ = _request(server.port, "PUT", "/api/joints",
+                    code, _ = server.request("PUT", "/api/joints",
                                        {"q_deg": [float(v) for v in rng.uniform(0.0, 90.0, 3)]})
                     moves += code == 200
                     refused += code != 200
@@ -438,13 +438,13 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
             elif event == "load":
                 set_load(random_load())
             time.sleep(float(rng.uniform(1.5, 5.0)))
-        _request(server.port, "DELETE", f"/api/estimations/{run_id}")
+        server.request("DELETE", f"/api/estimations/{run_id}")
         # phase 2, tared (the paper's workflow): unloaded reference at a pose, then loads there
         t_tared = time.time()
         set_load((0.0, 0.0, 0.0))
-        _request(server.port, "PUT", "/api/joints", {"q_deg": [float(v) for v in rng.uniform(15.0, 35.0, 3)]})
+        server.request("PUT", "/api/joints", {"q_deg": [float(v) for v in rng.uniform(15.0, 35.0, 3)]})
         moves += 1
-        code, ref = _request(server.port, "POST", "/api/estimations",
+        code, ref = server.request("POST", "/api/estimations",
                              {"kind": "joints", "options": {"set_reference": True}})
         ref = wait_run(ref["id"]) if code == 201 else ref
         if not (isinstance(ref, dict) and ref.get("status") == "done"):
@@ -455,7 +455,7 @@ def measure_dashboard(seconds: float, seed: int, log) -> dict[str, Any]:
             time.sleep(float(rng.uniform(1.5, 5.0)))
             if rng.random() < 0.25 / 0.55:
                 set_load(random_load())
-        _request(server.port, "DELETE", f"/api/estimations/{run_id}")
+        server.request("DELETE", f"/api/estimations/{run_id}")
     finally:
         stop.set()
         server.close()

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .common import machine_info
-from .dashboard import _hammer, _request, _Server
+from .dashboard import _hammer, start_server
 
 WARMUP_S = 60.0
 
@@ -50,7 +50,7 @@ def run(args) -> dict[str, Any]:
     quick = bool(getattr(args, "quick", False))
     minutes = 2.0 if quick else 15.0
     period = 5.0
-    server = _Server()
+    server = start_server()
     pid = server.proc.pid
     out: dict[str, Any] = {"benchmark": "soak", "machine": machine_info(), "phase_minutes": minutes,
                            "warmup_excluded_s": WARMUP_S, "target": "< 1 MB growth over 30 minutes"}
@@ -85,7 +85,7 @@ def run(args) -> dict[str, Any]:
         for w in workers:
             w.join(40)
         out["with_clients"].update(counts)
-        status, state = _request(server.port, "GET", "/api/state")
+        status, state = server.request("GET", "/api/state")
         out["server_still_answers"] = status == 200 and state["mode"] == "running"
     finally:
         server.close()

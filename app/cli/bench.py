@@ -11,8 +11,11 @@ import sys
 import bench
 from model.errors import InvalidRequest
 
-BENCHMARKS = tuple(sorted(m.name for m in pkgutil.iter_modules(bench.__path__) if m.name != "common"))
-"""Every module of ``bench/`` (but its helpers) is a benchmark with a ``run(args) -> dict``."""
+HELPERS = frozenset({"common", "serve", "estimation_lab"})
+"""Modules of ``bench/`` that the benchmarks use (``serve``: the ``trirod serve`` subprocess;
+``estimation_lab``: ``trirod bench estimation --case lab``)."""
+BENCHMARKS = tuple(sorted(m.name for m in pkgutil.iter_modules(bench.__path__) if m.name not in HELPERS))
+"""Every other module of ``bench/`` is a benchmark with a ``run(args) -> dict``."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
