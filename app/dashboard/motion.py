@@ -83,10 +83,15 @@ class SetpointSource(Protocol):
     name: str
     """Who streams (shown in refusals)."""
 
-    def next_setpoint(self, now: float, q_present: np.ndarray, q_setpoint: np.ndarray,
-                      max_step: float) -> np.ndarray | None:
+    def plan(self, now: float, q_present: np.ndarray, q_setpoint: np.ndarray) -> bool:
+        """This period's work before the step (the source's own checks, however long they take);
+        False: hold where it is this period."""
+
+    def step(self, q_setpoint: np.ndarray, max_step: float) -> np.ndarray | None:
         """This period's setpoint [rad] (3,), checked by the source against the safety rule and
-        within ``max_step`` [rad] of ``q_setpoint`` in every joint; None: hold where it is."""
+        within ``max_step`` [rad] of ``q_setpoint`` in every joint; None: hold where it is.
+        Called right after :meth:`plan`, and cheap: the step bound is the time since the last
+        setpoint was sent, measured now (a slow plan does not shorten the next step)."""
 
     def stream_ended(self, reason: str) -> None:
         """The motion service ended the stream (a stop, a lost bus, a refusal): ``reason`` says why."""
@@ -472,13 +477,16 @@ class MotionService:
         step bound, sent as it is; none: hold."""
         source = self._stream
         assert source is not None
-        now = time.monotonic()
-        dt = min(max(now - self._t_setpoint, 0.0), STREAM_MAX_DT_S)
-        max_step = self.stream_joint_speed * dt
         try:
-            q = source.next_setpoint(now, self._reading.q.copy(), self._q_set.copy(), max_step)
+            q = None
+            if source.plan(time.monotonic(), self._reading.q.copy(), self._q_set.copy()):
+                # the bound counts from the last send to this one, as the servo layer's speed check
+                # does: measured after the plan, so the plan's own time is not taken from the step
+                dt = min(max(time.monotonic() - self._t_setpoint, 0.0), STREAM_MAX_DT_S)
+                max_step = self.stream_joint_speed * dt
+                q = source.step(self._q_set.copy(), max_step)
         except Exception as exc:  # noqa: BLE001 - a source's bug ends its stream, not the loop
-            log.exception("next_setpoint of %s", source.name)
+            log.exception("the setpoint source %s failed", source.name)
             self._end_stream(f"the stream's source failed: {type(exc).__name__}: {exc}")
             return
         if q is None:

@@ -40,7 +40,7 @@ from model.teleop import PassivityOptions, TeleopMapping, held_work, workspace_c
 from .hub import Hub
 from .motion import MotionService, Refused
 from .parts import TeleopPart
-from .teleop_control import SILENT_AFTER_S, Sample, SessionMapping, TeleopController
+from .teleop_control import SILENT_AFTER_S, Sample, SessionMapping, TeleopController, load_line_kernels
 from .teleop_stats import LinkStats
 
 log = logging.getLogger("trirod.teleop")
@@ -271,7 +271,9 @@ class TeleopService:
             log.warning("teleop: %s took control over from %s", session.name, holder.name)
         log.info("teleop: %s (%s, %s) holds control", session.name, session.role, session.address)
         if controller is not None:
-            await self._open(controller)
+            await asyncio.get_running_loop().run_in_executor(None, load_line_kernels, self.hub.setup.config)
+            if self._controller is controller:  # not let go while the kernels loaded
+                await self._open(controller)
         self._broadcast(f"{session.name} holds control")
         self._publish(force=True)
 

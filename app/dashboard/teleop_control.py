@@ -1,9 +1,10 @@
 """Teleoperation's control-thread half: the holder's handle into joint setpoints, the force back.
 
 :class:`TeleopController` is the :class:`~app.dashboard.motion.SetpointSource` of the holder's
-stream (the motion service calls :meth:`~TeleopController.next_setpoint` each period, before
-it sends) and, after the servo reading, turns the force stream's message into the force the
-handle renders (:meth:`~TeleopController.on_force`). Both run in the control thread; the event
+stream (the motion service calls :meth:`~TeleopController.plan`, then
+:meth:`~TeleopController.step` each period, before it sends) and, after the servo reading,
+turns the force stream's message into the force the handle renders
+(:meth:`~TeleopController.on_force`). Both run in the control thread; the event
 loop only swaps the session's latest sample and mapping (single references, read as a whole).
 
 Each period, while the master commands (deadman held, no clutch, a sample within
@@ -18,6 +19,7 @@ dropped, and the next engagement re-anchors the mapping where the robot is (no j
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -59,6 +61,25 @@ again once the joints moved this far from where it last held (convergence and st
 
 _WITH_STABILITY = IKOptions()
 _WITHOUT_STABILITY = IKOptions(check_stability=False)
+_kernels_loaded = threading.Event()
+
+
+def load_line_kernels(config: RobotConfig) -> None:
+    """Run the line check once, off the control thread, before a master's first stream: its
+    compiled kernels (inverse kinematics, stability) load from numba's cache on first use, about
+    0.1 s that would stall the control loop's first engaged period (the master then looks silent
+    and is anchored again off its hand's path). Once per process; errors are the stream's to meet."""
+    if _kernels_loaded.is_set():
+        return
+    q = np.full(3, 0.5 * (config.joint_min + config.joint_max))
+    try:
+        eq = solve(config, q)
+        if eq.converged:
+            p = np.asarray(eq.platform_position)
+            plan_line(config, eq, p + np.array([0.0, 0.0, 1e-4]), max_step=LINE_STEP_M, options=_WITH_STABILITY)
+    except TriRodError:
+        return
+    _kernels_loaded.set()
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,8 +146,8 @@ class TeleopController:
         self._last = (0.0, False)
 
     # ------------------------------------------------------------------ SetpointSource
-    def next_setpoint(self, now: float, q_present: np.ndarray, q_setpoint: np.ndarray,
-                      max_step: float) -> np.ndarray | None:
+    def plan(self, now: float, q_present: np.ndarray, q_setpoint: np.ndarray) -> bool:
+        """The handle's target this period, its line checked and queued; False: hold."""
         self._streaming, self.ended_reason = True, ""
         s = self.session.latest
         config = self._config_of()
@@ -135,15 +156,19 @@ class TeleopController:
         if not _commands(s, now, self.silent_after):
             self._engaged = False
             self._backlog.clear()
-            return None
+            return False
         sm: SessionMapping = self.session.mapping
         if not self._engaged or sm is not self._mapping_used:
             if not self._anchor(config, s, sm, q_setpoint, now):
-                return None
+                return False
         if s is not self._used:
             self._used = s
             self.session.stats.on_used()
         self._plan_towards(config, target_of(sm.mapping, self._offset, s.x), sm.mapping.max_speed, now)
+        return True
+
+    def step(self, q_setpoint: np.ndarray, max_step: float) -> np.ndarray | None:
+        """The furthest point along the queued waypoints within ``max_step`` of ``q_setpoint``."""
         return self._walk(np.asarray(q_setpoint, dtype=float), max_step)
 
     def stream_ended(self, reason: str) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import numpy as np
 import pytest
@@ -185,17 +186,23 @@ class _Source:
 
     name = "test master"
 
-    def __init__(self, goal, *, greedy: bool = False) -> None:
+    def __init__(self, goal, *, greedy: bool = False, plan_s: float = 0.0) -> None:
         self.goal = np.asarray(goal, dtype=float)
         self.greedy = greedy
+        self.plan_s = plan_s
         self.hold = False
+        self.plans = 0
         self.steps: list[float] = []
         self.ended: list[str] = []
 
-    def next_setpoint(self, now, q_present, q_setpoint, max_step):
+    def plan(self, now, q_present, q_setpoint):
+        self.plans += 1
+        if self.plan_s:
+            time.sleep(self.plan_s)  # a plan as slow as a line check on a busy machine
+        return not self.hold
+
+    def step(self, q_setpoint, max_step):
         self.steps.append(max_step)
-        if self.hold:
-            return None
         if self.greedy:
             return self.goal
         return q_setpoint + np.clip(self.goal - q_setpoint, -max_step, max_step)
@@ -217,12 +224,33 @@ def test_a_stream_moves_the_robot_within_its_step_bound_and_refuses_goals_meanwh
     bound = motion.stream_joint_speed * STREAM_MAX_DT_S  # the longest period a step may cover
     assert steps.max() <= bound * (1 + 1e-6)
     source.hold = True  # no setpoint: the robot holds
-    n = len(robot.sent)
-    wait_for(lambda: len(source.steps) > 20, 5)
+    n, plans = len(robot.sent), source.plans
+    wait_for(lambda: source.plans > plans + 20, 5)
     assert len(robot.sent) == n
     assert motion.close_stream(source).result(2) is True and not robot.streaming
     assert source.ended == []  # closed by its owner: not told
     assert np.allclose(motion.move_joints(np.zeros(3)).result(2), 0.0)  # goals again
+
+
+def test_a_slow_plan_does_not_slow_the_stream():
+    # each period's plan takes most of the period: the step bound still counts from send to send,
+    # so the joints move at the stream's speed (counted from the period's start, it gave 40 %)
+    hub = make_hub()
+    robot = FakeRobot(speed=D(400))
+    motion = MotionService(hub, robot, rate_hz=100.0, max_joint_speed=D(90))
+    hub.publish(motion.initial_part())
+    motion.start()
+    try:
+        source = _Source(np.radians([60.0, 0.0, 0.0]), plan_s=0.006)
+        assert motion.open_stream(source).result(2) is True
+        t0 = time.monotonic()
+        wait_for(lambda: hub.motion.q_setpoint[0] >= D(40.0), 5, what="40 deg of the stream")
+        speed = D(40.0) / (time.monotonic() - t0)
+        assert speed >= 0.8 * motion.stream_joint_speed, f"{math.degrees(speed):.1f} deg/s"
+        steps = np.abs(np.diff(np.array(robot.sent), axis=0)).max(axis=1)
+        assert steps.max() <= motion.stream_joint_speed * STREAM_MAX_DT_S * (1 + 1e-6)
+    finally:
+        motion.close()
 
 
 def test_a_stop_ends_the_stream_and_says_why(service):

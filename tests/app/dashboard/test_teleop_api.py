@@ -100,6 +100,33 @@ def test_sessions_watch_until_they_take_control_and_one_holds_it_at_a_time(app):
     assert wait_for(lambda: app.get("/api/state").json()["teleop"]["holder"] is None, 5)
 
 
+def test_the_line_checks_kernels_load_before_a_masters_stream_opens(app, monkeypatch):
+    # their first call loads them (about 0.1 s): in the control thread it would stall the first
+    # engaged period, so the take loads them first, off the control thread
+    import app.dashboard.teleop as teleop_module
+    from app.dashboard.teleop_control import load_line_kernels
+
+    calls = []
+    service = app.app.state.teleop
+
+    def recording(config):
+        calls.append((config, service.motion._stream is not None, threading.current_thread().name))
+        load_line_kernels(config)
+
+    monkeypatch.setattr(teleop_module, "load_line_kernels", recording)
+    with app.websocket_connect("/api/teleop") as ws:
+        ws.send_text(json.dumps({"type": "hello", "name": "warm"}))
+        ws.send_text(json.dumps({"type": "take"}))
+        _until(ws, lambda m: m["type"] == "status" and m["you_hold_control"])
+        wait_for(lambda: service.motion._stream is not None, 5, what="the stream")
+        ws.send_text(json.dumps({"type": "release"}))
+        _until(ws, lambda m: m["type"] == "status" and m["holder"] is None)
+    assert len(calls) == 1
+    config, stream_open, thread = calls[0]
+    assert config is app.app.state.hub.setup.config and not stream_open
+    assert thread != "trirod-control"
+
+
 def test_a_master_moves_the_sphere_and_gets_the_force_of_each_period_back(app):
     _home(app)
     start = present_deg(app)

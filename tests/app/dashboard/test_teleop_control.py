@@ -54,7 +54,7 @@ class Rig:
         self.now += PERIOD
         if self._hand is not None and not self.silent:
             self._sample()
-        q = self.ctl.next_setpoint(self.now, self.q, self.q, MAX_STEP)
+        q = self.ctl.step(self.q, MAX_STEP) if self.ctl.plan(self.now, self.q, self.q) else None
         if q is not None:
             assert np.max(np.abs(q - self.q)) <= MAX_STEP * (1 + 1e-9)
             self.q = q
