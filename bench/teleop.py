@@ -37,6 +37,7 @@ The load average is reported at the start and the end: the machine is shared.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -182,20 +183,29 @@ class Master:
         device's loop is hard real-time: when this process runs late (a loaded machine) the steps
         it missed are run at once, each at its own instant and ``dt``, and all sent (the hand's
         physics and the passivity controller never take a longer step than the device's; the
-        round trip of a sample counts from when it was sent)."""
+        round trip of a sample counts from when it was sent). This process's garbage collector is
+        held off meanwhile: a full collection here takes about 0.1 s (numpy, scipy and numba are
+        loaded), a pause a device's loop does not have and that the server rightly takes for a
+        silent master."""
         step = 1.0 / rate
         n = int(round(duration * rate))
-        t0 = time.monotonic()
-        k = 0
-        while k < n:
-            due = min(n, int((time.monotonic() - t0) / step) + 1)
-            while k < due:
-                x, enable = operator(k * step, step, self.rendered)
-                self.sample(x, enable, t=t0 + k * step)
-                k += 1
-            delay = t0 + k * step - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+        collecting = gc.isenabled()
+        gc.disable()
+        try:
+            t0 = time.monotonic()
+            k = 0
+            while k < n:
+                due = min(n, int((time.monotonic() - t0) / step) + 1)
+                while k < due:
+                    x, enable = operator(k * step, step, self.rendered)
+                    self.sample(x, enable, t=t0 + k * step)
+                    k += 1
+                delay = t0 + k * step - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        finally:
+            if collecting:
+                gc.enable()
 
     def close(self) -> None:
         try:

@@ -10,6 +10,7 @@ view. Routes: ``/`` the dashboard page (``static/``), ``/api/...`` the REST API
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import sys
 from contextlib import asynccontextmanager
@@ -134,6 +135,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             app.state.viser_port = server.get_port()
             app.state.view_running = True
         app.state.scene = scene
+        _freeze_startup_objects()
         try:
             yield
         finally:
@@ -154,6 +156,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
             hub.close()
             store.close()
             sys.setswitchinterval(previous_switch)
+            gc.unfreeze()  # what the start kept is collectable again (a test process starts many apps)
             app.state.started = False
 
     # the Swagger UI at /docs is served from the package's own copy (fastapi-offline): the
@@ -285,6 +288,16 @@ def _allowed_methods(request: Request) -> list[str]:
         if regex.match(path):
             methods |= {m.upper() for m in ops}
     return sorted(methods)
+
+
+def _freeze_startup_objects() -> None:
+    """Keep the objects the start made (the libraries, the services, the tables) out of every
+    later full garbage collection: with numpy, scipy, numba, viser and FastAPI loaded one took 0.1
+    to 0.17 s, every thread stopped meanwhile (the control loop, the teleoperation link, the
+    cameras). What is made from now on is collected as before."""
+    gc.collect()
+    gc.freeze()
+    log.info("%d objects of the start kept out of garbage collection", gc.get_freeze_count())
 
 
 def _servo_calibration(settings: Settings):
