@@ -10,8 +10,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
+import os
 import shutil
 import sys
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -139,14 +143,15 @@ def _workspace(args: argparse.Namespace) -> int:
             figure_workspace,
         )
 
-        figure_workspace(free, out / "fig3_workspace.png")
+        jobs: list[tuple[Callable[..., None], tuple]] = [(figure_workspace, (free, out / "fig3_workspace.png"))]
         if loaded:
             axis_loads = [r for r in loaded if np.count_nonzero(r.spec.force) == 1]
-            figure_slices(free, axis_loads or loaded, out / "fig4_slices.png")
+            jobs.append((figure_slices, (free, axis_loads or loaded, out / "fig4_slices.png")))
         if stability:
-            figure_stability(free, out / "stability_margin.png")
+            jobs.append((figure_stability, (free, out / "stability_margin.png")))
         if critical is not None:
-            figure_critical(free, out / "critical_load.png")
+            jobs.append((figure_critical, (free, out / "critical_load.png")))
+        _draw(args, jobs)
         files["figures"] = sorted(p.name for p in out.glob("*.png"))
     summary["files"] = files
     save_json(summary, out / "summary.json")
@@ -161,11 +166,25 @@ def _stiffness(args: argparse.Namespace) -> int:
     if not args.no_figures:
         from .analysis_figures import figure_principal, figure_stiffness
 
-        figure_stiffness(res, out / "fig5_stiffness.png")
-        figure_principal(res, out / "principal_stiffness.png")
+        _draw(args, [(figure_stiffness, (res, out / "fig5_stiffness.png")),
+                     (figure_principal, (res, out / "principal_stiffness.png"))])
     save_json(summary, out / "summary.json")
     _report(args, summary, out)
     return 0
+
+
+def _draw(args: argparse.Namespace, jobs: list[tuple[Callable[..., None], tuple]]) -> None:
+    """Draw the figures, each in its own process on the sweep's cores (matplotlib draws on one
+    core; the four of ``trirod workspace`` took 4.4 s one after the other); in this process for
+    ``--executor serial`` or one worker."""
+    workers = min(len(jobs), args.workers or os.cpu_count() or 1)
+    if workers <= 1 or args.executor == "serial" or not sys.platform.startswith("linux"):
+        for fn, fn_args in jobs:
+            fn(*fn_args)
+        return
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        for done in [pool.submit(fn, *fn_args) for fn, fn_args in jobs]:
+            done.result()
 
 
 def _report(args: argparse.Namespace, summary: dict[str, Any], out: Path) -> None:

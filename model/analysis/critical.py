@@ -80,9 +80,13 @@ def critical_load(
     d = np.asarray(direction, dtype=float)
     d = d / np.linalg.norm(d)
     f0 = np.asarray(eq.force, dtype=float)
-    # a failed solve near a fold would otherwise spend hundreds of continuation steps; with
-    # 8 the ramp is twice as fast and the crossing moves by less than one bisection step
-    opts = dataclasses.replace(options or eq.options, max_continuation_steps=8)
+    # each solve starts from a stable equilibrium at most one ramp step away, so Newton from it
+    # (the warm start and its damped fallback) follows the branch as far as it goes; past a
+    # fold no continuation can succeed and one costs most of the ramp (two thirds of it with
+    # 8 steps): none is tried. On the 8^3 grid of the default robot the loads found are those
+    # of 8 steps at 9 bisections (to 1e-3 N); at the sweep's 4, 8 of the 512 moved by one
+    # bisection step (0.125 N) and the sweep took 7.6 s instead of 14.6 s.
+    opts = dataclasses.replace(options or eq.options, max_continuation_steps=0)
 
     def at(s: float, prev: Equilibrium) -> Equilibrium:
         return solve(eq.config, eq.q, f0 + s * d, eq.moment, initial=prev, options=opts)

@@ -44,10 +44,22 @@ def test_workspace_writes_every_point_and_a_summary(workspace_dir):
     assert v.safe and region.check(np.radians([90.0, 90.0, 90.0])).safe
 
 
+FIGURES = ("fig3_workspace.png", "fig4_slices.png", "stability_margin.png", "critical_load.png")
+
+
 def test_workspace_figures_are_drawn(workspace_dir):
-    for name in ("fig3_workspace.png", "fig4_slices.png", "stability_margin.png"):
+    for name in FIGURES:
         data = (workspace_dir / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_figures_drawn_in_worker_processes_are_those_drawn_here(workspace_dir, tmp_path):
+    # the two-worker run above drew each figure in its own process; one process draws the same
+    rc = main(["workspace", "--resolution", "4", "--chunk-size", "16", "--executor", "serial", "--quiet",
+               "-o", str(tmp_path)])
+    assert rc == 0
+    for name in FIGURES:
+        assert (tmp_path / name).read_bytes() == (workspace_dir / name).read_bytes(), name
 
 
 def test_stiffness_command(tmp_path, capsys):
