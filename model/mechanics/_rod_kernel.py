@@ -21,14 +21,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-_NB = dict(cache=True, nogil=False, fastmath=False)
-"""Compile options of the rod kernels. They keep the interpreter lock: a call lasts 0.01 to 0.3 ms,
-and releasing the lock for it costs the caller a wait to take it back, up to the switch
-interval (1 ms in the dashboard) whenever another thread runs Python meanwhile. Beside a busy
-Python thread, a teleoperation period's line check took 1.9 ms median (5.1 ms p95) with the
-lock released and 0.4 ms (0.8 ms) with it kept, as alone; a tracked joint fit beside a 100 Hz
-thread took 64 to 68 ms against 75 to 80, and that thread was no later (p99 0.6 to 0.8 ms
-against 1.0 to 1.3)."""
+_NB = dict(cache=True, nogil=True, fastmath=False)
 
 
 @nb.njit(**_NB)
