@@ -143,7 +143,7 @@ def _workspace(args: argparse.Namespace) -> int:
             figure_workspace,
         )
 
-        jobs: list[tuple[Callable[..., None], tuple]] = [(figure_workspace, (free, out / "fig3_workspace.png"))]
+        jobs: list[tuple[Callable[..., None], tuple]] = []  # the longest first: the two workers end together
         if loaded:
             axis_loads = [r for r in loaded if np.count_nonzero(r.spec.force) == 1]
             jobs.append((figure_slices, (free, axis_loads or loaded, out / "fig4_slices.png")))
@@ -151,6 +151,7 @@ def _workspace(args: argparse.Namespace) -> int:
             jobs.append((figure_stability, (free, out / "stability_margin.png")))
         if critical is not None:
             jobs.append((figure_critical, (free, out / "critical_load.png")))
+        jobs.append((figure_workspace, (free, out / "fig3_workspace.png")))
         _draw(args, jobs)
         files["figures"] = sorted(p.name for p in out.glob("*.png"))
     summary["files"] = files

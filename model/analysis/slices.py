@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from itertools import permutations
 
 import numpy as np
+from numba import njit
 
 from ..errors import InvalidRequest
 
@@ -93,50 +94,75 @@ class Slice:
 def cut(verts: np.ndarray, vals: np.ndarray | None, axis: int, offset: float) -> Slice:
     """Intersect image tetrahedra (T, 4, 3) with the plane ``x[axis] = offset``."""
     d = verts[..., axis] - offset
-    hit = (d.min(axis=1) < 0) & (d.max(axis=1) > 0)
+    hit = np.flatnonzero((d.min(axis=1) < 0) & (d.max(axis=1) > 0))
     keep = [a for a in range(3) if a != axis]
+    if hit.size == 0:
+        return Slice(axis=axis, offset=float(offset), polygons=(), values=())
+    ea, eb = np.array(_EDGES).T
+    V, D = verts[hit][:, :, keep], d[hit]  # (H, 4, 2), (H, 4)
+    da, db = D[:, ea], D[:, eb]  # (H, 6) each
+    crosses = ((da < 0) != (db < 0)) & (da != db)
+    s = np.where(crosses, da / np.where(crosses, da - db, 1.0), 0.0)[..., None]  # (H, 6, 1)
+    pts = V[:, ea] + s * (V[:, eb] - V[:, ea])  # (H, 6, 2): the crossings of every edge
+    n = crosses.sum(axis=1)
+    centre = (pts * crosses[..., None]).sum(axis=1) / np.maximum(n, 1)[:, None]
+    angle = np.where(crosses, np.arctan2(pts[..., 1] - centre[:, 1:2], pts[..., 0] - centre[:, :1]), np.inf)
+    order = np.argsort(angle, axis=1)  # counter-clockwise, the non-crossing edges last
+    pts = np.take_along_axis(pts, order[..., None], axis=1)
+    if vals is not None:
+        W = vals[hit]  # (H, 4, k)
+        pv = np.take_along_axis(W[:, ea] + s * (W[:, eb] - W[:, ea]), order[..., None], axis=1)
     polys: list[np.ndarray] = []
     pvals: list[np.ndarray] = []
-    for t in np.flatnonzero(hit):
-        pts, vv = [], []
-        for a, b in _EDGES:
-            da, db = d[t, a], d[t, b]
-            if (da < 0) != (db < 0) and da != db:
-                s = da / (da - db)
-                pts.append(verts[t, a, keep] + s * (verts[t, b, keep] - verts[t, a, keep]))
-                if vals is not None:
-                    vv.append(vals[t, a] + s * (vals[t, b] - vals[t, a]))
-        if len(pts) < 3:
-            continue
-        P = np.array(pts)
-        c = P.mean(0)
-        order = np.argsort(np.arctan2(P[:, 1] - c[1], P[:, 0] - c[0]))
-        polys.append(P[order])
-        pvals.append(np.array(vv)[order] if vals is not None else np.zeros((len(P), 0)))
+    for i in np.flatnonzero(n >= 3):
+        polys.append(pts[i, : n[i]])
+        pvals.append(pv[i, : n[i]] if vals is not None else np.zeros((n[i], 0)))
     return Slice(axis=axis, offset=float(offset), polygons=tuple(polys), values=tuple(pvals))
 
 
 def rasterize(sl: Slice, lo: np.ndarray, hi: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Union of the slice's polygons on a pixel grid: (mask (nv, nu), u centres, v centres).
 
-    A pixel is inside when its centre lies in some polygon.
+    A pixel is inside when its centre lies in some polygon (on an edge counts as inside).
     """
     u = np.arange(lo[0] + spacing / 2, hi[0], spacing)
     v = np.arange(lo[1] + spacing / 2, hi[1], spacing)
-    mask = np.zeros((v.size, u.size), dtype=bool)
-    for P in sl.polygons:
-        pl, ph = P.min(0), P.max(0)
-        iu = np.searchsorted(u, [pl[0], ph[0]])
-        iv = np.searchsorted(v, [pl[1], ph[1]])
-        if iu[0] >= iu[1] or iv[0] >= iv[1]:
-            continue
-        U, V = np.meshgrid(u[iu[0] : iu[1]], v[iv[0] : iv[1]])
-        inside = np.ones(U.shape, dtype=bool)
-        for a in range(len(P)):  # convex, counter-clockwise: left of every edge
-            p, q = P[a], P[(a + 1) % len(P)]
-            inside &= (q[0] - p[0]) * (V - p[1]) - (q[1] - p[1]) * (U - p[0]) >= 0
-        mask[iv[0] : iv[1], iu[0] : iu[1]] |= inside
+    mask = np.zeros((v.size, u.size), dtype=np.bool_)
+    if sl.polygons and u.size and v.size:
+        counts = np.array([len(P) for P in sl.polygons], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        _fill_convex(np.concatenate(sl.polygons).astype(float), starts, counts, u, v, mask)
     return mask, u, v
+
+
+@njit(cache=True)
+def _fill_convex(points, starts, counts, u, v, mask):  # pragma: no cover - numba
+    """Set the pixels (centres ``u`` x ``v``) inside each convex counter-clockwise polygon.
+    Compiled (hand-written): a figure rasterises thousands of small polygons per plane, and
+    OpenCV's fill also paints the outline's pixels, which would grow every region by one."""
+    nu, nv = u.size, v.size
+    for p in range(starts.size):
+        s, m = starts[p], counts[p]
+        x0, x1, y0, y1 = np.inf, -np.inf, np.inf, -np.inf
+        for a in range(m):
+            x0, x1 = min(x0, points[s + a, 0]), max(x1, points[s + a, 0])
+            y0, y1 = min(y0, points[s + a, 1]), max(y1, points[s + a, 1])
+        i0, i1 = np.searchsorted(u, x0), np.searchsorted(u, x1)
+        j0, j1 = np.searchsorted(v, y0), np.searchsorted(v, y1)
+        for j in range(j0, min(j1, nv)):
+            for i in range(i0, min(i1, nu)):
+                if mask[j, i]:
+                    continue
+                inside = True
+                for a in range(m):
+                    px, py = points[s + a, 0], points[s + a, 1]
+                    b = a + 1 if a + 1 < m else 0
+                    qx, qy = points[s + b, 0], points[s + b, 1]
+                    if (qx - px) * (v[j] - py) - (qy - py) * (u[i] - px) < 0:
+                        inside = False
+                        break
+                if inside:
+                    mask[j, i] = True
 
 
 def workspace_volume(verts: np.ndarray) -> tuple[float, float]:

@@ -102,6 +102,34 @@ def _affine_positions(shape, A, b, lo, hi):
     return Q @ A.T + b
 
 
+def test_the_rasterised_union_is_every_pixel_whose_centre_lies_in_a_polygon():
+    """The compiled rasteriser against a direct test of every pixel centre, on random convex
+    polygons that overlap, touch the grid's border and leave it."""
+    from scipy.spatial import ConvexHull
+
+    from model.analysis import Slice, rasterize
+
+    rng = np.random.default_rng(7)
+    polys = []
+    for _ in range(40):
+        pts = rng.uniform(-1.0, 1.0, 2) * 0.012 + rng.normal(0, 0.002, (int(rng.integers(3, 7)), 2))
+        hull = ConvexHull(pts)
+        polys.append(pts[hull.vertices])  # counter-clockwise
+    sl = Slice(axis=2, offset=0.0, polygons=tuple(polys), values=tuple(np.zeros((len(P), 0)) for P in polys))
+    lo, hi, h = np.array([-0.01, -0.012]), np.array([0.011, 0.009]), 0.25e-3
+    mask, u, v = rasterize(sl, lo, hi, h)
+    U, V = np.meshgrid(u, v)
+    expected = np.zeros_like(mask)
+    for P in polys:
+        inside = np.ones(U.shape, dtype=bool)
+        for a in range(len(P)):
+            p, q = P[a], P[(a + 1) % len(P)]
+            inside &= (q[0] - p[0]) * (V - p[1]) - (q[1] - p[1]) * (U - p[0]) >= 0
+        expected |= inside
+    assert mask.shape == (v.size, u.size) and 0.1 < expected.mean() < 0.9
+    assert np.array_equal(mask, expected)
+
+
 def test_slice_and_volume_are_exact_for_an_affine_map():
     """A linear map sends the joint box to a parallelepiped: volume |det A| and known slices."""
     A = np.array([[0.02, 0.005, 0.0], [-0.004, 0.03, 0.002], [0.001, 0.0, 0.025]])
