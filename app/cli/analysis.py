@@ -177,9 +177,11 @@ def _stiffness(args: argparse.Namespace) -> int:
 def _draw(args: argparse.Namespace, jobs: list[tuple[Callable[..., None], tuple]]) -> None:
     """Draw the figures, each in its own process on the sweep's cores (matplotlib draws on one
     core; the four of ``trirod workspace`` took 4.4 s one after the other); in this process for
-    ``--executor serial`` or one worker."""
+    ``--executor serial``, one worker, or a Dask cluster (its client's threads live on in this
+    process, and a fork copies whatever lock one of them holds)."""
     workers = min(len(jobs), args.workers or os.cpu_count() or 1)
-    if workers <= 1 or args.executor == "serial" or not sys.platform.startswith("linux"):
+    if (workers <= 1 or args.executor == "serial" or getattr(args, "scheduler", None)
+            or not sys.platform.startswith("linux")):
         for fn, fn_args in jobs:
             fn(*fn_args)
         return
