@@ -17,6 +17,7 @@ quantisation, offset, torque constant and the friction band).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -41,9 +42,25 @@ class TorqueForceMap:
     J: np.ndarray
     """d(servo torques) / d(force) (3, 3) [m]."""
 
-    @property
+    @cached_property
     def condition(self) -> float:
+        """Condition number of ``J`` (a singular pose gives no force)."""
         return float(np.linalg.cond(self.J))
+
+    @cached_property
+    def J_inverse(self) -> np.ndarray:
+        """``J``'s inverse (3, 3) [1/m]."""
+        return np.linalg.inv(self.J)
+
+    def moved_to(self, eq: Equilibrium) -> TorqueForceMap:
+        """The same slopes at ``eq``'s joints, force and torques (a reading near this map's
+        equilibrium): ``J``'s condition and inverse are not worked out again."""
+        moved = TorqueForceMap(np.array(eq.q, dtype=float), np.array(eq.force, dtype=float),
+                               np.array(eq.servo_torques, dtype=float), self.J)
+        for name in ("condition", "J_inverse"):
+            if name in self.__dict__:
+                moved.__dict__[name] = self.__dict__[name]
+        return moved
 
     def torques(self, force) -> np.ndarray:
         """Servo torques the linear map predicts under ``force`` [N]."""
@@ -88,7 +105,7 @@ def force_from_torques(fmap: TorqueForceMap, torques: ShaftTorques) -> CurrentsF
     if not fmap.condition < MAX_CONDITION:
         nan = np.full(3, np.nan)
         return CurrentsForceEstimate(torques.time, nan, np.full((3, 3), np.nan), torques, fmap.q, False)
-    Jinv = np.linalg.inv(fmap.J)
+    Jinv = fmap.J_inverse
     force = Jinv @ fmap.measurement(torques.torque)
     cov = Jinv @ np.diag(torques.variance) @ Jinv.T
     return CurrentsForceEstimate(torques.time, force, 0.5 * (cov + cov.T), torques, fmap.q, True)

@@ -100,7 +100,7 @@ class ForcePublisher:
             m = self._map = torque_force_map(eq)
             self.linearisations += 1
         else:  # same slopes, this equilibrium's torques
-            m = TorqueForceMap(np.array(eq.q), np.array(eq.force), np.array(eq.servo_torques), m.J)
+            m = m.moved_to(eq)
         torques, self._memory = shaft_torques(self.calibration, self._memory, time=time, velocity=velocity,
                                               current=current, temperature=temperature, load_torque=eq.servo_torques,
                                               profile_acceleration=profile_acceleration)

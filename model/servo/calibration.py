@@ -130,6 +130,7 @@ class ServoCalibration:
     def __post_init__(self) -> None:
         if len(self.servos) != 3 or not all(isinstance(s, ServoConstants) for s in self.servos):
             raise ConfigError("servos: expected three servo entries (joints 1-3)")
+        object.__setattr__(self, "_vectors", {})  # vector()'s arrays: the inverse model reads 14 a reading
 
     @property
     def calibrated(self) -> bool:
@@ -139,8 +140,13 @@ class ServoCalibration:
         return self.source not in ("nominal", "")
 
     def vector(self, name: str) -> np.ndarray:
-        """One constant of the three servos as an array (3,)."""
-        return np.array([getattr(s, name) for s in self.servos], dtype=float)
+        """One constant of the three servos as a read-only array (3,)."""
+        cached = self._vectors.get(name)  # type: ignore[attr-defined]
+        if cached is None:
+            cached = np.array([getattr(s, name) for s in self.servos], dtype=float)
+            cached.setflags(write=False)
+            self._vectors[name] = cached  # type: ignore[attr-defined]
+        return cached
 
     def to_dict(self) -> dict[str, Any]:
         return {"format": FORMAT, "version": VERSION, "source": self.source, "created": self.created,

@@ -63,3 +63,17 @@ def test_linearised_at_a_loaded_equilibrium_it_is_exact_there(unloaded) -> None:
     fmap = torque_force_map(eq)
     est = force_from_torques(fmap, _torques(0.0, np.array(eq.servo_torques), 1e-8))
     assert np.allclose(est.force, f, atol=1e-9)
+
+
+def test_a_map_moved_to_a_nearby_equilibrium_keeps_its_slopes_and_inverts_as_a_fresh_one(unloaded) -> None:
+    eq0, S = unloaded
+    fmap = torque_force_map(eq0, S)
+    _ = fmap.condition, fmap.J_inverse  # worked out once, here
+    eq = solve(DEFAULT_CONFIG, Q + np.radians([0.2, -0.1, 0.1]), np.array([0.0, 0.0, -0.2]), initial=eq0)
+    moved = fmap.moved_to(eq)
+    assert moved.J is fmap.J and moved.J_inverse is fmap.J_inverse and moved.condition == fmap.condition
+    assert np.array_equal(moved.q, eq.q) and np.array_equal(moved.tau_eq, eq.servo_torques)
+    fresh = type(fmap)(np.array(eq.q), np.array(eq.force), np.array(eq.servo_torques), np.array(fmap.J))
+    tau = np.array(eq.servo_torques) + np.array([1e-3, -2e-3, 5e-4])
+    a, b = force_from_torques(moved, _torques(0.0, tau, 1e-8)), force_from_torques(fresh, _torques(0.0, tau, 1e-8))
+    assert np.allclose(a.force, b.force, rtol=1e-12, atol=1e-15) and np.allclose(a.covariance, b.covariance, rtol=1e-12)
