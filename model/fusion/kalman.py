@@ -102,6 +102,11 @@ class FusionOptions:
     unobserved_rate_sd: float = 1.0
     """The force's random walk once unobserved that long [N / sqrt(s)], until its variance is
     back at the prior's (``initial_force_sd``): a held estimate does not keep a narrow band."""
+    observing_sd: float = 1.0
+    """Currents of moving servos count as observing the force only where they alone would
+    give it within this sd [N] in every direction: a streamed motion's currents (each goal's
+    acceleration burst in them, sd of tens of newtons) say nothing of a load hung meanwhile,
+    and must not keep a vision estimate of seconds ago narrow."""
     use_currents: bool = True
     """False: the servo readings only advance time (a vision-only filter, for comparison)."""
 
@@ -479,7 +484,16 @@ class ForceFusion:
         stat = float(mean @ mean) / (3.0 * w / (2.0 - w))
         o = self.options
         active = stat > o.step_nis or (nis[4] > 0 and stat > o.step_release)
-        return x, 0.5 * (P + P.T), np.array([*mean, stat, float(active), m.time])
+        observed = m.time if self._currents_observe(m.J[rows], m.white_var[rows]) else nis[5]
+        return x, 0.5 * (P + P.T), np.array([*mean, stat, float(active), observed])
+
+    def _currents_observe(self, J: np.ndarray, white_var: np.ndarray) -> bool:
+        """Whether these rows of the currents alone give the force within ``observing_sd``."""
+        if J.shape[0] < 3:
+            return False
+        info = J.T @ (J / white_var[:, None])
+        eig = np.linalg.eigvalsh(0.5 * (info + info.T))
+        return bool(eig[0] > 0 and 1.0 / eig[0] <= self.options.observing_sd**2)
 
     @staticmethod
     def _vision_H(v: VisionMeasurement) -> np.ndarray:

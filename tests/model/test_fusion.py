@@ -283,3 +283,31 @@ def test_with_nothing_measured_the_band_opens_back_to_the_prior() -> None:
     assert sds[int(0.5 / DT)] < 0.02  # within the first second: the slow random walk only
     assert sds[-1] == pytest.approx(opts.initial_force_sd, rel=0.01)  # then back to the prior, not beyond
     assert np.all(np.diff(sds) >= -1e-12)
+
+
+@pytest.mark.parametrize("white, opens", [(WHITE, False), (1.0, True)])
+def test_currents_that_say_nothing_of_the_force_do_not_keep_a_vision_estimate_narrow(white, opens) -> None:
+    """While the servos move the currents count as observing the force only where they resolve
+    it: sliding servos' currents (mN m noise) do, and the band stays narrow; a streamed
+    motion's (each goal's acceleration burst in them, here sd 1 N m) do not, and a second after
+    the last vision estimate its band opens as if nothing were measured (it did not: a held
+    0.3 N kept a 5 mN band for as long as the robot moved)."""
+    ff = ForceFusion()
+    t, f = 0.0, np.array([0.0, 0.0, -0.3])
+    for k in range(100):
+        t += DT
+        _static(ff, t, J @ f)
+        if k % 10 == 0:
+            ff.add_vision(VisionMeasurement(t, f, VISION_SD**2 * np.eye(3)))
+    assert np.all(ff.estimate().std < 0.01)
+    rng = np.random.default_rng(3)
+    for _ in range(300):  # 3 s of motion without vision
+        t += DT
+        z = J @ f + rng.normal(0, np.sqrt(white), 3)
+        out = ff.update_currents(CurrentsMeasurement(t, z, J, np.full(3, white), np.full(3, FRICTION_SLIDE + white),
+                                                     np.full(3, BIAS), np.ones(3, bool), np.zeros(3, bool),
+                                                     np.full(3, 0.2)))
+    if opens:
+        assert out.std.max() > 0.3  # the 2-sd band is wider than the 0.3 N it held: no claim
+    else:
+        assert out.std.max() < 0.05 and abs(out.force[2] + 0.3) < 0.05
