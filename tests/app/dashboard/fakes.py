@@ -137,3 +137,19 @@ def make_hub():
 
     return Hub(SetupPart(DEFAULT_CONFIG, "defaults", False, tuple(default_cameras(width=320, height=240)),
                          "nominal"), camera_count=2, cameras_unavailable=None)
+
+
+def started_motion(robot, *, config=None, rate_hz: float = 200.0, max_joint_speed: float = np.radians(90.0)):
+    """(hub, motion): a hub (``config`` in its setup, default the default robot's) and a motion
+    service on ``robot``, its first part published and its threads started; close it after."""
+    from dataclasses import replace
+
+    from app.dashboard.motion import MotionService
+
+    hub = make_hub()
+    if config is not None:
+        hub.publish(replace(hub.setup, config=config))
+    motion = MotionService(hub, robot, rate_hz=rate_hz, max_joint_speed=max_joint_speed)
+    hub.publish(motion.initial_part())
+    motion.start()
+    return hub, motion

@@ -14,17 +14,14 @@ from app.dashboard.setup import load_robot_config
 from model import DEFAULT_CONFIG, save_config, solve
 
 from ..conftest_helpers import wait_for
-from .fakes import FakeRobot, make_hub
+from .fakes import FakeRobot, make_hub, started_motion
 
 D = math.radians
 
 
 def test_a_new_configuration_is_what_the_motion_service_checks_and_solves():
-    hub = make_hub()
     robot = FakeRobot(speed=D(200))
-    motion = MotionService(hub, robot, rate_hz=200.0, max_joint_speed=D(90))
-    hub.publish(motion.initial_part())
-    motion.start()
+    hub, motion = started_motion(robot)
     try:
         goal = np.radians([90.0, 0.0, 0.0])  # safe on the default robot (stress under 3.0 GPa)
         assert np.allclose(motion.move_joints(goal).result(10), goal)

@@ -14,31 +14,21 @@ from app.dashboard.parts import GOAL_TOLERANCE
 from model import DEFAULT_CONFIG
 
 from ..conftest_helpers import wait_for
-from .fakes import FakeRobot, make_hub
+from .fakes import FakeRobot, make_hub, started_motion
 
 D = math.radians
 
 
 @pytest.fixture()
 def service():
-    hub = make_hub()
     robot = FakeRobot(speed=D(200))
-    motion = MotionService(hub, robot, rate_hz=200.0, max_joint_speed=D(90))
-    hub.publish(motion.initial_part())
-    motion.start()
+    hub, motion = started_motion(robot)
     yield hub, robot, motion
     motion.close()
 
 
 def _strict_service(robot):
-    hub = make_hub()
-    from dataclasses import replace
-
-    hub.publish(replace(hub.setup, config=DEFAULT_CONFIG.replace(safety_factor=1.8)))  # limit 2.0 GPa
-    motion = MotionService(hub, robot, rate_hz=200.0, max_joint_speed=D(90))
-    hub.publish(motion.initial_part())
-    motion.start()
-    return hub, motion
+    return started_motion(robot, config=DEFAULT_CONFIG.replace(safety_factor=1.8))  # limit 2.0 GPa
 
 
 def test_an_accepted_goal_is_reached_and_moving_lasts_until_the_tolerance(service):
@@ -235,11 +225,8 @@ def test_a_stream_moves_the_robot_within_its_step_bound_and_refuses_goals_meanwh
 def test_a_slow_plan_does_not_slow_the_stream():
     # each period's plan takes most of the period: the step bound still counts from send to send,
     # so the joints move at the stream's speed (counted from the period's start, it gave 40 %)
-    hub = make_hub()
     robot = FakeRobot(speed=D(400))
-    motion = MotionService(hub, robot, rate_hz=100.0, max_joint_speed=D(90))
-    hub.publish(motion.initial_part())
-    motion.start()
+    hub, motion = started_motion(robot, rate_hz=100.0)
     try:
         source = _Source(np.radians([60.0, 0.0, 0.0]), plan_s=0.006)
         assert motion.open_stream(source).result(2) is True
