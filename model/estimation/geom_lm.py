@@ -21,6 +21,7 @@ from ..mechanics.config import RobotConfig
 from ..errors import InvalidRequest, NotConverged
 from ..mechanics.solver import Equilibrium, solve
 from . import geometric as geo
+from ._image_kernels import segment_clearance
 from .camera_motion import MOVED_SHIFT_PX, apparent_motion_note, camera_motion_test, image_shift, moved_cameras
 from .observe import Observation
 from .results import Cancelled, ForceEstimate, JointEstimate
@@ -113,8 +114,7 @@ def _near_parts(eq: Equilibrium, cam: Camera, pixels: np.ndarray, margin: float 
     A, B = arm_geometry(eq.config, eq.q)
     pa, pb = cam.project(A), cam.project(B)
     arm_r = geo.ARM_RADIUS * cam.fx / np.maximum(cam.depth(0.5 * (A + B)), 1e-3)
-    d, _ = geo._point_segment_distance(pixels, pa, pb)
-    near = np.any(d < arm_r[None] + margin, axis=1)
+    near = segment_clearance(pixels, pa, pb, arm_r) < margin
     c = np.asarray(eq.platform_position)
     sph_r = eq.config.platform_radius * cam.fx / max(float(cam.depth(c)), 1e-3)
     near |= np.linalg.norm(pixels - cam.project(c[None])[0], axis=1) < sph_r + margin
@@ -185,12 +185,11 @@ def _reliability(fit: geo.FitResult, obs: Observation, opts: GeomOptions, *, abs
     mv = geo.evaluate(fit.eq.config, geo.Parameters((0, 1, 2), np.concatenate([fit.eq.q, fit.eq.force])),
                       np.asarray(fit.eq.q), obs, initial=fit.eq, jacobian=False)
     if mv is not None:
-        r, _ = geo.coarse_residuals(mv, obs, reverse_weight=1.0)
+        r, _ = geo.coarse_residuals(mv, obs, reverse_weight=1.0, forward=False)
         start = 0
         for ci, view in enumerate(obs.views):
-            nn = mv.pix[ci].shape[0] * mv.pix[ci].shape[1]
-            rev = r[start + nn:start + nn + len(view.rod_pixels)]
-            start += nn + len(view.rod_pixels)
+            rev = r[start:start + len(view.rod_pixels)]
+            start += len(view.rod_pixels)
             rev = rev[~_near_parts(fit.eq, view.camera, view.rod_pixels)]
             if rev.size and np.mean(rev < 12.0) < opts.min_explained:
                 reasons.append(f"camera {view.camera.name!r}: {100 * np.mean(rev >= 12.0):.0f} % of the observed "

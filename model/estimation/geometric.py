@@ -40,6 +40,7 @@ from ..mechanics.geometry import arm_geometry
 from ..imaging.render import hermite_upsample, project_centrelines, scene_from_equilibrium
 from ..mechanics.sensitivity import sensitivities
 from ..mechanics.solver import Equilibrium, solve
+from ._image_kernels import profile_samples, segment_clearance
 from .observe import Observation, View, sample_bilinear
 from .profiles import fit_rod_profiles
 
@@ -168,17 +169,6 @@ def _normals(pix: np.ndarray) -> np.ndarray:
     return np.stack([-t[..., 1], t[..., 0]], axis=-1)
 
 
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distances (K, S) from points (K, 2) to segments a (S, 2) -> b (S, 2), and the segment
-    parameters t (K, S) of the closest points."""
-    d = b - a
-    ll = np.maximum(np.sum(d * d, axis=-1), 1e-12)
-    t = np.clip(((p[:, None, :] - a[None]) * d[None]).sum(-1) / ll[None], 0.0, 1.0)
-    c = a[None] + t[..., None] * d[None]
-    e = p[:, None, :] - c
-    return np.sqrt(np.sum(e * e, axis=-1)), t
-
-
 # --- node selection ------------------------------------------------------------------------
 
 
@@ -218,8 +208,7 @@ def select_nodes(mv: ModelView, obs: Observation, *, window: float, skip_ends: i
         # arms
         pa, pb = cam.project(A), cam.project(B)
         arm_r = ARM_RADIUS * cam.fx / np.maximum(cam.depth(0.5 * (A + B)), 1e-3)
-        dist, _ = _point_segment_distance(flat, pa, pb)
-        near_arm = (dist - arm_r[None]).min(axis=1).reshape(R, M) < window + 2.0
+        near_arm = segment_clearance(flat, pa, pb, arm_r).reshape(R, M) < window + 2.0
         # sphere
         c = cam.project(np.asarray(eq.platform_position)[None])[0]
         sph_r = eq.config.platform_radius * cam.fx / max(float(cam.depth(np.asarray(eq.platform_position))), 1e-3)
@@ -231,8 +220,7 @@ def select_nodes(mv: ModelView, obs: Observation, *, window: float, skip_ends: i
             a = np.concatenate([pix[o, :-1] for o in others])
             b = np.concatenate([pix[o, 1:] for o in others])
             hwo = np.concatenate([hw[o, :-1] for o in others])
-            d, _ = _point_segment_distance(pix[r], a, b)
-            near_rod[r] = (d - hwo[None]).min(axis=1) < window + hw[r] + 3.0
+            near_rod[r] = segment_clearance(pix[r], a, b, hwo) < window + hw[r] + 3.0
         counts[cam.name] = {
             "visible": int(use.sum()), "near_arm": int((near_arm & use).sum()),
             "near_sphere": int((near_sphere & use).sum()), "near_other_rod": int((near_rod & use).sum()),
@@ -268,12 +256,7 @@ def edge_offsets(view: View, pix: np.ndarray, normals: np.ndarray, half_width: n
     h = PROFILE_STEP
     n_s = int(math.ceil(window / h))
     s = np.arange(-n_s, n_s + 1) * h  # (S,)
-    tang = np.stack([normals[:, 1], -normals[:, 0]], axis=-1)
-    g = 0.0
-    for o in strip:
-        pts = (pix + o * tang)[:, None, :] + s[None, :, None] * normals[:, None, :]
-        g = g + sample_bilinear(view.grey, pts)
-    g = g / len(strip)
+    g = profile_samples(view.grey, pix, normals, s, strip)
     # the local background: the profile's darker end (a lab's backdrop is not one level)
     q = max(2, int(round(2.0 / h)))
     base = np.minimum(g[:, :q].mean(axis=1), g[:, -q:].mean(axis=1))
@@ -451,11 +434,7 @@ def _profile_blur(view, pix, nrm, hw, window, strip):
     h = PROFILE_STEP
     n_s = int(math.ceil(window / h))
     s = np.arange(-n_s, n_s + 1) * h
-    tang = np.stack([nrm[:, 1], -nrm[:, 0]], axis=-1)
-    g = 0.0
-    for o in strip:
-        g = g + sample_bilinear(view.grey, (pix + o * tang)[:, None, :] + s[None, :, None] * nrm[:, None, :])
-    g = g / len(strip)
+    g = profile_samples(view.grey, pix, nrm, s, strip)
     q = max(2, int(round(2.0 / h)))
     g = g - np.minimum(g[:, :q].mean(axis=1), g[:, -q:].mean(axis=1))[:, None]
     fit = _fit(g, s, np.zeros(len(pix)), 2.0 * hw, view.noise / math.sqrt(len(strip)), reach=4.0, free_sigma=True)
@@ -526,9 +505,11 @@ def _nearest_on_polylines(x: np.ndarray, pix: np.ndarray):
 
 
 def coarse_residuals(mv: ModelView, obs: Observation, *, reverse_weight: float = 0.5,
-                     cap: float = 300.0, reverse: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+                     cap: float = 300.0, reverse: bool = True,
+                     forward: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Forward (observed DT at model nodes) and reverse (observed rod pixels to the model's
-    centrelines) terms [px], with their Jacobian when the model view has one."""
+    centrelines) terms [px], per camera in that order, with their Jacobian when the model
+    view has one; ``forward``/``reverse`` False leave a term out."""
     rs, Js = [], []
     for ci, view in enumerate(obs.views):
         pix = mv.pix[ci]
@@ -537,13 +518,14 @@ def coarse_residuals(mv: ModelView, obs: Observation, *, reverse_weight: float =
         cam = view.camera
         inside = ((flat[:, 0] > 0) & (flat[:, 0] < cam.width - 1) & (flat[:, 1] > 0) & (flat[:, 1] < cam.height - 1))
         inside[np.arange(R * M) % M < mv.sampling.subdivide] = False  # base clamp: at the arm
-        dt = np.minimum(sample_bilinear(view.coarse_dt, flat, view.coarse), cap)
-        rs.append(np.where(inside, dt, 0.0))
-        if mv.dpix is not None:
-            gx = sample_bilinear(view.coarse_dt_grad[0], flat, view.coarse)
-            gy = sample_bilinear(view.coarse_dt_grad[1], flat, view.coarse)
-            g = np.stack([gx, gy], -1) * (inside & (dt < cap))[:, None]
-            Js.append(np.einsum("ki,kij->kj", g, mv.dpix[ci].reshape(R * M, 2, -1)))
+        if forward:
+            dt = np.minimum(sample_bilinear(view.coarse_dt, flat, view.coarse), cap)
+            rs.append(np.where(inside, dt, 0.0))
+            if mv.dpix is not None:
+                gx = sample_bilinear(view.coarse_dt_grad[0], flat, view.coarse)
+                gy = sample_bilinear(view.coarse_dt_grad[1], flat, view.coarse)
+                g = np.stack([gx, gy], -1) * (inside & (dt < cap))[:, None]
+                Js.append(np.einsum("ki,kij->kj", g, mv.dpix[ci].reshape(R * M, 2, -1)))
         if not reverse:
             continue
         # reverse term: nearest model node (k-d tree), then the closer of its two segments
@@ -559,6 +541,26 @@ def coarse_residuals(mv: ModelView, obs: Observation, *, reverse_weight: float =
             dc = (1 - tt)[:, None, None] * dpa + tt[:, None, None] * dpb
             Js.append(reverse_weight * np.einsum("ki,kij->kj", u, dc))
     return np.concatenate(rs), (np.concatenate(Js) if Js else None)
+
+
+def on_rods_fraction(mv: ModelView, obs: Observation) -> float:
+    """The fraction of the model's nodes within :data:`.observe.NEAR_RODS_PX` of the observed
+    rods (nodes outside an image, and those at the base clamps, count as on them)."""
+    near, total = 0, 0
+    for ci, view in enumerate(obs.views):
+        pix = mv.pix[ci]
+        R, M = pix.shape[:2]
+        flat = pix.reshape(-1, 2)
+        cam = view.camera
+        inside = ((flat[:, 0] > 0) & (flat[:, 0] < cam.width - 1) & (flat[:, 1] > 0) & (flat[:, 1] < cam.height - 1))
+        inside[np.arange(R * M) % M < mv.sampling.subdivide] = False  # base clamp: at the arm
+        mask = view.near_rods
+        h, w = mask.shape
+        c = np.rint((flat[inside] + 0.5) / view.coarse - 0.5).astype(np.int64)
+        on = mask[np.clip(c[:, 1], 0, h - 1), np.clip(c[:, 0], 0, w - 1)] > 0
+        near += int(on.sum()) + int((~inside).sum())
+        total += R * M
+    return near / max(total, 1)
 
 
 # --- the optimiser ----------------------------------------------------------------------------
@@ -683,12 +685,10 @@ def fit(
     hw_px = 0.5 * config.rod_diameter * obs.views[0].camera.fx / float(np.median(mv0.depth[0]))
     win = window if window is not None else hw_px + 7.0
     if coarse is None:
-        rc, _ = coarse_residuals(mv0, obs, reverse=False)
-        nodes = sum(p.shape[0] * p.shape[1] for p in mv0.pix)
-        # the median node's distance to the observed rods (the mask is a rod's core: a node on
-        # the rod reads 0; gaps where the mask breaks, at the arms, the sphere, crossings, do not
-        # count unless they are the majority)
-        coarse = float(np.median(rc[:nodes])) > 6.0
+        # the coarse stage unless most nodes start on the observed rods (the mask is a rod's
+        # core: gaps where it breaks, at the arms, the sphere, crossings, do not count unless
+        # they are the majority)
+        coarse = on_rods_fraction(mv0, obs) < 0.5
     if coarse:
         t0 = time.perf_counter()
 

@@ -10,6 +10,7 @@ Images come one per camera, in the calibration's order; colour is converted to g
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import math
 
@@ -50,10 +51,6 @@ class View:
     """Grey level separating rods from background [DN]."""
     coarse_mask: np.ndarray = field(repr=False)
     """(H/coarse, W/coarse) uint8 0/1: thin bright structures (rods)."""
-    coarse_dt: np.ndarray = field(repr=False)
-    """Distance to the nearest coarse_mask pixel, in full-resolution pixels, float32."""
-    coarse_dt_grad: np.ndarray = field(repr=False)
-    """(2, h, w) gradient of coarse_dt per full-resolution pixel (d/du, d/dv)."""
     coarse: int
     """Downsampling factor of the coarse images."""
     rod_pixels: np.ndarray = field(repr=False)
@@ -62,6 +59,43 @@ class View:
     """(H/coarse, W/coarse) uint8 0/1: every bright structure (rods, arms, sphere, anything
     else), for the check of foreign objects."""
 
+    # The distance transform and its gradient are made when first asked for: the coarse
+    # stage and the global search use them, a tracked frame that starts on the rods does
+    # not (3 to 4 ms a camera at 2560 x 1920).
+    @cached_property
+    def coarse_dt(self) -> np.ndarray:
+        """Distance to the nearest coarse_mask pixel, in full-resolution pixels, float32."""
+        if self.coarse_mask.size == 0:
+            return np.zeros((0, 0), np.float32)
+        dt = cv2.distanceTransform((1 - self.coarse_mask).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
+        return dt.astype(np.float32) * self.coarse
+
+    @cached_property
+    def coarse_dt_grad(self) -> np.ndarray:
+        """(2, h, w) gradient of coarse_dt per full-resolution pixel (d/du, d/dv)."""
+        dt = self.coarse_dt
+        if dt.size == 0:
+            return np.zeros((2, 0, 0), np.float32)
+        gx = cv2.Sobel(dt, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / (8.0 * self.coarse))
+        gy = cv2.Sobel(dt, cv2.CV_32F, 0, 1, ksize=3, scale=1.0 / (8.0 * self.coarse))
+        return np.stack([gx, gy])
+
+    @cached_property
+    def near_rods(self) -> np.ndarray:
+        """(H/coarse, W/coarse) uint8 0/1: coarse pixels whose centre lies within
+        :data:`NEAR_RODS_PX` full-resolution pixels of a coarse_mask pixel's (the fit's "does
+        the model start on the rods?" test, without a distance transform)."""
+        if self.coarse_mask.size == 0:
+            return self.coarse_mask
+        r = NEAR_RODS_PX / self.coarse
+        k = 2 * int(math.floor(r)) + 1
+        yy, xx = np.mgrid[:k, :k] - k // 2
+        disk = ((xx * xx + yy * yy) <= r * r).astype(np.uint8)
+        return cv2.dilate(self.coarse_mask, disk)
+
+
+NEAR_RODS_PX = 6.0
+"""A model node this close to the observed rods [full-resolution px] is on them."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,29 +234,21 @@ def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coa
     # background + 30 % of the contrast; the base (dark) stays below it
     threshold = background + max(0.3 * (peak - background), 8.0 * noise / COARSE)
     if not coarse:
-        empty = np.zeros((0, 0), np.float32)
         return View(camera=camera, grey=grey, background=background, noise=noise, threshold=threshold,
-                    coarse_mask=np.zeros((0, 0), np.uint8), coarse_dt=empty, coarse_dt_grad=np.zeros((2, 0, 0), np.float32),
-                    coarse=COARSE, rod_pixels=np.zeros((0, 2)))
+                    coarse_mask=np.zeros((0, 0), np.uint8), coarse=COARSE, rod_pixels=np.zeros((0, 2)))
     binary = (small > threshold).astype(np.uint8)
     distance = float(np.linalg.norm(camera.center_world))
     px_per_m = camera.fx / max(distance, 1e-3) / COARSE
     thin = rod_mask(small_raw, ROD_DIAMETER * px_per_m, noise / COARSE, MIN_ROD_PIECE_M * px_per_m)
     if thin.sum() < 10:
         raise InvalidRequest(f"{where}: no rod found in the image")
-
-    dt = cv2.distanceTransform((1 - thin).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
-    dt = dt.astype(np.float32) * COARSE
-    gx = cv2.Sobel(dt, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / (8.0 * COARSE))
-    gy = cv2.Sobel(dt, cv2.CV_32F, 0, 1, ksize=3, scale=1.0 / (8.0 * COARSE))
     found = cv2.findNonZero(thin)  # (K, 1, 2) x, y in row order, as np.nonzero's, 3x faster
     found = found.reshape(-1, 2) if found is not None else np.zeros((0, 2), np.int32)
     stride = max(1, len(found) // 600)
     pix = found[::stride].astype(np.float64)
     pix = COARSE * (pix + 0.5) - 0.5  # coarse pixel centre in full-resolution coordinates
     return View(camera=camera, grey=grey, background=background, noise=noise, threshold=threshold,
-                coarse_mask=thin, coarse_dt=dt, coarse_dt_grad=np.stack([gx, gy]), coarse=COARSE,
-                rod_pixels=pix, coarse_bright=binary)
+                coarse_mask=thin, coarse=COARSE, rod_pixels=pix, coarse_bright=binary)
 
 
 def prepare(images, cameras, *, coarse: bool = True) -> Observation:
