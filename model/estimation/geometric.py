@@ -105,19 +105,32 @@ class Parameters:
 
 @dataclass(eq=False)
 class ModelView:
-    """The model evaluated at one parameter vector, projected into every camera."""
+    """The model evaluated at one parameter vector, projected into every camera.
+
+    ``dpix`` is formed when first read (the rods' sensitivities, 0.7 ms an evaluation): a
+    least-squares step that is rejected, or a look at where the model is, needs none."""
 
     eq: Equilibrium
     sampling: Sampling
     points: np.ndarray  # (3, M, 3) residual nodes [m]
     pix: list[np.ndarray]  # per camera (3, M, 2)
-    dpix: list[np.ndarray] | None  # per camera (3, M, 2, n_free)
     depth: list[np.ndarray]  # per camera (3, M)
+    dpix_of: Callable[[], list[np.ndarray]] | None = field(default=None, repr=False)
+    """Makes ``dpix``; None: this view has no Jacobian."""
+    _dpix: list[np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def dpix(self) -> list[np.ndarray] | None:
+        """Per camera (3, M, 2, n_free): d pixel / d free parameters (None: not evaluated with one)."""
+        if self._dpix is None and self.dpix_of is not None:
+            self._dpix, self.dpix_of = self.dpix_of(), None
+        return self._dpix
 
 
 def evaluate(config: RobotConfig, params: Parameters, x: np.ndarray, obs: Observation, *,
              initial: Equilibrium | None, jacobian: bool, sampling: Sampling = JOINT_SAMPLING) -> ModelView | None:
-    """Solve the model at ``x`` and project it; None if the solve does not converge."""
+    """Solve the model at ``x`` and project it; None if the solve does not converge.
+    ``jacobian``: the view's ``dpix`` can be read (formed when it first is)."""
     v = params.full(x)
     q = v[:3]
     if np.any(q < config.joint_min - 0.05) or np.any(q > config.joint_max + 0.05):
@@ -127,20 +140,21 @@ def evaluate(config: RobotConfig, params: Parameters, x: np.ndarray, obs: Observ
         return None
     k = sampling.subdivide
     P = _upsample_points(eq, k)
-    dP = None
-    if jacobian:
+    pix, jac, depth = [], [], []
+    for view in obs.views:
+        p, J = view.camera.project_with_jacobian(P)
+        pix.append(p)
+        jac.append(J)
+        depth.append(view.camera.depth(P))
+
+    def dpix_of() -> list[np.ndarray]:
         s = sensitivities(eq)
         full = np.concatenate([s.drods_dq, s.drods_dforce], axis=-1)  # (3, N+1, 3, 6)
         dP = _upsample_linear(full[..., list(params.free)], k)
-    pix, dpix, depth = [], [], []
-    for view in obs.views:
-        cam = view.camera
-        p, J = cam.project_with_jacobian(P)
-        pix.append(p)
-        depth.append(cam.depth(P))
-        if dP is not None:
-            dpix.append(np.einsum("rmij,rmjk->rmik", J, dP))
-    return ModelView(eq=eq, sampling=sampling, points=P, pix=pix, dpix=dpix if jacobian else None, depth=depth)
+        return [np.einsum("rmij,rmjk->rmik", J, dP) for J in jac]
+
+    return ModelView(eq=eq, sampling=sampling, points=P, pix=pix, depth=depth,
+                     dpix_of=dpix_of if jacobian else None)
 
 
 def _upsample_points(eq: Equilibrium, k: int) -> np.ndarray:
@@ -505,12 +519,13 @@ def _nearest_on_polylines(x: np.ndarray, pix: np.ndarray):
 
 
 def coarse_residuals(mv: ModelView, obs: Observation, *, reverse_weight: float = 0.5,
-                     cap: float = 300.0, reverse: bool = True,
-                     forward: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+                     cap: float = 300.0, reverse: bool = True, forward: bool = True,
+                     jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Forward (observed DT at model nodes) and reverse (observed rod pixels to the model's
-    centrelines) terms [px], per camera in that order, with their Jacobian when the model
-    view has one; ``forward``/``reverse`` False leave a term out."""
+    centrelines) terms [px], per camera in that order, with their Jacobian when ``jacobian``
+    and the model view has one; ``forward``/``reverse`` False leave a term out."""
     rs, Js = [], []
+    dpix = mv.dpix if jacobian else None
     for ci, view in enumerate(obs.views):
         pix = mv.pix[ci]
         R, M = pix.shape[:2]
@@ -521,21 +536,21 @@ def coarse_residuals(mv: ModelView, obs: Observation, *, reverse_weight: float =
         if forward:
             dt = np.minimum(sample_bilinear(view.coarse_dt, flat, view.coarse), cap)
             rs.append(np.where(inside, dt, 0.0))
-            if mv.dpix is not None:
+            if dpix is not None:
                 gx = sample_bilinear(view.coarse_dt_grad[0], flat, view.coarse)
                 gy = sample_bilinear(view.coarse_dt_grad[1], flat, view.coarse)
                 g = np.stack([gx, gy], -1) * (inside & (dt < cap))[:, None]
-                Js.append(np.einsum("ki,kij->kj", g, mv.dpix[ci].reshape(R * M, 2, -1)))
+                Js.append(np.einsum("ki,kij->kj", g, dpix[ci].reshape(R * M, 2, -1)))
         if not reverse:
             continue
         # reverse term: nearest model node (k-d tree), then the closer of its two segments
         x = view.rod_pixels
         j, tt, dmin, c = _nearest_on_polylines(x, pix)
         rs.append(reverse_weight * np.minimum(dmin, cap))
-        if mv.dpix is not None:
+        if dpix is not None:
             seg_r, seg_m = np.divmod(j, M - 1)
-            dpa = mv.dpix[ci][seg_r, seg_m]
-            dpb = mv.dpix[ci][seg_r, seg_m + 1]
+            dpa = dpix[ci][seg_r, seg_m]
+            dpb = dpix[ci][seg_r, seg_m + 1]
             u = (c - x) / np.maximum(dmin, 1e-9)[:, None]
             u *= (dmin < cap)[:, None]
             dc = (1 - tt)[:, None, None] * dpa + tt[:, None, None] * dpb
@@ -696,7 +711,7 @@ def fit(
             mv = ev.view(x)
             if mv is None:
                 return np.full(n_c, 1e3)
-            return coarse_residuals(mv, obs)[0]
+            return coarse_residuals(mv, obs, jacobian=False)[0]
 
         def jac_c(x):
             mv = ev.view(x)
@@ -704,7 +719,7 @@ def fit(
                 return np.zeros((n_c, x.size))
             return coarse_residuals(mv, obs)[1]
 
-        n_c = coarse_residuals(mv0, obs)[0].size
+        n_c = coarse_residuals(mv0, obs, jacobian=False)[0].size
         res = least_squares(fun_c, x, jac_c, method="trf", loss="soft_l1", f_scale=8.0, bounds=(lo, hi),
                             x_scale=params.scale, max_nfev=40, xtol=1e-6, ftol=1e-6)
         x = res.x
