@@ -125,6 +125,24 @@ def as_grey(image: np.ndarray, where: str) -> np.ndarray:
     return img
 
 
+def percentiles(values: np.ndarray, q) -> np.ndarray:
+    """``np.percentile(values, q)`` (its linear rule); 8-bit values through their histogram.
+
+    An 8-bit image's levels are 256 integers: the order statistics come from a cumulative
+    histogram in one pass, where ``np.percentile`` partitions the array once per percentile
+    (1 ms for a coarse image's quarter; the preprocessing takes four of them a frame)."""
+    v = np.asarray(values)
+    qs = np.atleast_1d(np.asarray(q, dtype=np.float64))
+    if v.dtype != np.uint8 or v.size == 0:
+        return np.percentile(v, qs)
+    cum = np.cumsum(np.bincount(v.ravel(), minlength=256))
+    rank = qs / 100.0 * (v.size - 1)
+    lo = np.floor(rank)
+    a = np.searchsorted(cum, lo, side="right").astype(np.float64)
+    b = np.searchsorted(cum, np.minimum(lo + 1, v.size - 1), side="right").astype(np.float64)
+    return a + (b - a) * (rank - lo)
+
+
 MIN_ROD_PIECE_M = 0.006
 """Shortest piece of rod the coarse mask keeps [m at the robot]: screw heads, highlights of the
 fabric's weave and other small bright spots are shorter."""
@@ -152,20 +170,27 @@ def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: floa
     k = int(2 * round(1.5 * max(rod_px, 1.0)) + 1)
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
     if small.dtype == np.uint8:  # an 8-bit image's block means come as 8 bits: its opening 3x faster
-        top = cv2.subtract(small, cv2.morphologyEx(small, cv2.MORPH_OPEN, disk)).astype(np.float32)
+        top8 = cv2.subtract(small, cv2.morphologyEx(small, cv2.MORPH_OPEN, disk))
+        top = top8.astype(np.float32)
+        med = float(percentiles(top8[::4, ::4], 50.0)[0])
+        # |level - median| in half levels: integers again
+        spread = 1.4826 * 0.5 * float(percentiles(
+            np.abs(2 * top8[::4, ::4].astype(np.int16) - int(round(2 * med))).astype(np.uint8), 50.0)[0])
     else:
         img = small.astype(np.float32, copy=False)
         top = cv2.subtract(img, cv2.morphologyEx(img, cv2.MORPH_OPEN, disk))
+        sub = top[::4, ::4]
+        spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
     sig = max(0.45 * rod_px, 0.7)
     blurred = cv2.GaussianBlur(top, (0, 0), sig)
-    sub = top[::4, ::4]
-    spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
     thr = max(6.0 * spread, 5.0 * noise, 2.0)
-    # the curvature and the side test only where the top-hat is bright (a few % of the pixels)
-    ys, xs = np.nonzero(blurred > thr)
+    # the curvature and the side test only where the top-hat is bright (a few % of the pixels;
+    # OpenCV's list of them, in np.nonzero's order, 10x faster)
+    found = cv2.findNonZero((blurred > thr).view(np.uint8))
     mask = np.zeros(top.shape, np.uint8)
-    if xs.size == 0:
+    if found is None:
         return mask
+    xs, ys = found.reshape(-1, 2).T
     dxx = cv2.Sobel(blurred, cv2.CV_32F, 2, 0, ksize=3)[ys, xs]
     dyy = cv2.Sobel(blurred, cv2.CV_32F, 0, 2, ksize=3)[ys, xs]
     dxy = cv2.Sobel(blurred, cv2.CV_32F, 1, 1, ksize=3)[ys, xs]
@@ -216,15 +241,17 @@ def prepare_view(image: np.ndarray, camera: Camera, where: str = "image", *, coa
     if coarse:
         small_raw = cv2.resize(grey[: hc * COARSE, : wc * COARSE], (wc, hc), interpolation=cv2.INTER_AREA)
         small = small_raw.astype(np.float32)
-        sub = small[::2, ::2]
+        sub = small_raw[::2, ::2]
     else:  # the levels alone (a tared force needs no coarse image): as many pixels, no resampling (8 ms)
-        sub = np.asarray(grey[COARSE // 2: hc * COARSE: 2 * COARSE, COARSE // 2: wc * COARSE: 2 * COARSE], np.float32)
-    background, peak = (float(v) for v in np.percentile(sub, [50.0, 99.9]))
-    rows = np.asarray(grey[::32, ::2], dtype=np.float32)  # background noise from neighbour differences
-    d = np.diff(rows, axis=1)
+        sub = grey[COARSE // 2: hc * COARSE: 2 * COARSE, COARSE // 2: wc * COARSE: 2 * COARSE]
+    background, peak = (float(v) for v in percentiles(sub, [50.0, 99.9]))
+    rows = grey[::32, ::2]  # background noise from neighbour differences
+    eight = rows.dtype == np.uint8
+    d = np.diff(rows.astype(np.int16 if eight else np.float32), axis=1)
     dark = (rows[:, 1:] < background + 10.0) & (rows[:, :-1] < background + 10.0)
+    step = np.abs(d[dark]).astype(np.uint8 if eight else np.float32)
     # neighbours 2 px apart: the blur does not correlate the noise (it is added after the blur)
-    noise = max(1.4826 * float(np.median(np.abs(d[dark]))) / math.sqrt(2.0), 0.3) if dark.any() else 1.0
+    noise = max(1.4826 * float(percentiles(step, 50.0)[0]) / math.sqrt(2.0), 0.3) if dark.any() else 1.0
     if peak - background < MIN_CONTRAST:
         raise InvalidRequest(
             f"{where}: no bright rods on the background (contrast {peak - background:.1f} DN, "

@@ -10,7 +10,7 @@ import pytest
 from model import DEFAULT_CONFIG
 from model.estimation import geometric as geo
 from model.estimation._image_kernels import profile_samples, segment_clearance
-from model.estimation.observe import NEAR_RODS_PX, prepare, sample_bilinear
+from model.estimation.observe import NEAR_RODS_PX, percentiles, prepare, sample_bilinear
 from model.imaging.camera import default_cameras
 from model.imaging.twin import make_twin, twin_images
 
@@ -88,3 +88,15 @@ def test_the_fits_on_the_rods_test_agrees_with_the_median_distance_it_replaces(s
             verdicts.append((median > NEAR_RODS_PX, geo.on_rods_fraction(mv, obs) < 0.5))
     assert all(old == new for old, new in verdicts), verdicts
     assert {v for v, _ in verdicts} == {True, False}  # both verdicts were met
+
+
+def test_percentiles_of_8_bit_levels_are_numpys():
+    rng = np.random.default_rng(5)
+    qs = [0.0, 10.0, 50.0, 73.3, 99.9, 100.0]
+    for n in (1, 2, 7, 1000, 77777):
+        v = rng.integers(0, 256, n).astype(np.uint8)
+        np.testing.assert_allclose(percentiles(v, qs), np.percentile(v, qs), rtol=0, atol=1e-9)
+    skewed = np.concatenate([np.full(5000, 12, np.uint8), rng.integers(200, 256, 7).astype(np.uint8)])
+    np.testing.assert_allclose(percentiles(skewed, qs), np.percentile(skewed, qs), rtol=0, atol=1e-9)
+    f = rng.normal(size=101).astype(np.float32)  # other types: numpy's own
+    np.testing.assert_array_equal(percentiles(f, qs), np.percentile(f, qs))
