@@ -21,11 +21,37 @@ from .mechanics.safety import Safety as Safety
 from .mechanics.safety import assess_safety as assess_safety
 from .mechanics.stability import Stability as Stability
 from .mechanics.stability import assess_stability as assess_stability
-from .mechanics.ik import IKOptions as IKOptions
-from .mechanics.ik import IKResult as IKResult
-from .mechanics.ik import IKSolution as IKSolution
-from .mechanics.ik import solve_ik as solve_ik
-from .mechanics.ik import workspace_box as workspace_box
-from .mechanics.cartesian import CartesianPath as CartesianPath
-from .mechanics.cartesian import jog_target as jog_target
-from .mechanics.cartesian import plan_line as plan_line
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the names below, for readers and type checkers
+    from .mechanics.cartesian import CartesianPath as CartesianPath
+    from .mechanics.cartesian import jog_target as jog_target
+    from .mechanics.cartesian import plan_line as plan_line
+    from .mechanics.ik import IKOptions as IKOptions
+    from .mechanics.ik import IKResult as IKResult
+    from .mechanics.ik import IKSolution as IKSolution
+    from .mechanics.ik import solve_ik as solve_ik
+    from .mechanics.ik import workspace_box as workspace_box
+
+# The inverse kinematics and the Cartesian paths (and SciPy's optimisers under them, 0.3 s)
+# load when first named: a sweep or a figure that needs neither starts sooner.
+_LAZY = {
+    "IKOptions": ".mechanics.ik", "IKResult": ".mechanics.ik", "IKSolution": ".mechanics.ik",
+    "solve_ik": ".mechanics.ik", "workspace_box": ".mechanics.ik",
+    "CartesianPath": ".mechanics.cartesian", "jog_target": ".mechanics.cartesian", "plan_line": ".mechanics.cartesian",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

@@ -15,30 +15,35 @@ from model.errors import InvalidRequest, NotConverged, TriRodError
 
 from .parser import Parser
 
-# Command modules, in the order they appear in --help.
-COMMAND_MODULES = (
-    "app.cli.solve",
-    "app.cli.ik",
-    "app.cli.estimate",
-    "app.cli.bench",
-    "app.cli.analysis",
-    "app.cli.design",
-    "app.cli.serve",
-    "app.cli.record",
-    "app.cli.replay",
-    "app.cli.hardware",
-    "app.cli.vision",
+# Command modules, in the order they appear in --help, with the commands each registers.
+COMMANDS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("app.cli.solve", ("solve",)),
+    ("app.cli.ik", ("ik",)),
+    ("app.cli.estimate", ("estimate",)),
+    ("app.cli.bench", ("bench",)),
+    ("app.cli.analysis", ("workspace", "stiffness")),
+    ("app.cli.design", ("design",)),
+    ("app.cli.serve", ("serve",)),
+    ("app.cli.record", ("record",)),
+    ("app.cli.replay", ("replay",)),
+    ("app.cli.hardware", ("sim-servos", "servo")),
+    ("app.cli.vision", ("calibrate", "dataset")),
 )
+COMMAND_MODULES = tuple(module for module, _ in COMMANDS)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole command tree, or only the module that registers ``command`` (a run of one
+    command does not import the others': the inverse kinematics' and the estimators' modules
+    took 0.66 s of a ``trirod workspace`` run's start)."""
     parser = Parser(
         prog="trirod",
         description="TriRod parallel continuum robot: model, estimation, hardware, dashboard.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMAND_MODULES:
+    modules = [m for m, names in COMMANDS if command in names] or list(COMMAND_MODULES)
+    for name in modules:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:  # a command whose module is absent is skipped
@@ -50,8 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(words[0] if words else None)  # "--help" or a typo: every command
+    args = parser.parse_args(words)
     try:
         result = args.func(args)
     except KeyboardInterrupt:

@@ -43,3 +43,18 @@ def test_a_negative_exponent_reaches_the_ik_command(capsys) -> None:
 def test_an_option_is_still_an_option() -> None:
     with pytest.raises(SystemExit):
         build_parser().parse_args(["ik", "--xyz-mm", "1", "-x", "140"])
+
+
+def test_the_command_table_names_what_each_module_registers() -> None:
+    """A run builds only its command's module (app.cli.COMMANDS): the table must say which
+    module registers which command."""
+    from app.cli import COMMANDS
+
+    registered = {}
+    for module, names in COMMANDS:
+        tree = build_parser(names[0])
+        sub = next(a for a in tree._actions if isinstance(a, argparse._SubParsersAction))
+        registered[module] = tuple(sub.choices)
+        assert registered[module] == names, (module, registered[module], names)
+    everything = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert list(everything.choices) == [n for _, names in COMMANDS for n in names]
