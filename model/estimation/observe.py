@@ -143,6 +143,18 @@ def percentiles(values: np.ndarray, q) -> np.ndarray:
     return a + (b - a) * (rank - lo)
 
 
+def robust_spread(values: np.ndarray) -> float:
+    """1.4826 times the median absolute deviation (a normal law's sigma); 8-bit values through
+    :func:`percentiles`: their deviations in half levels are integers again, those past 255
+    held at 255 (a median below the clip is unchanged by it)."""
+    v = np.asarray(values)
+    if v.dtype != np.uint8:
+        return 1.4826 * float(np.median(np.abs(v - np.median(v))))
+    med = float(percentiles(v, 50.0)[0])
+    dev = np.abs(2 * v.astype(np.int16) - int(round(2 * med)))
+    return 1.4826 * 0.5 * float(percentiles(np.minimum(dev, 255).astype(np.uint8), 50.0)[0])
+
+
 MIN_ROD_PIECE_M = 0.006
 """Shortest piece of rod the coarse mask keeps [m at the robot]: screw heads, highlights of the
 fabric's weave and other small bright spots are shorter."""
@@ -171,16 +183,12 @@ def rod_mask(small: np.ndarray, rod_px: float, noise: float, min_length_px: floa
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
     if small.dtype == np.uint8:  # an 8-bit image's block means come as 8 bits: its opening 3x faster
         top8 = cv2.subtract(small, cv2.morphologyEx(small, cv2.MORPH_OPEN, disk))
+        spread = robust_spread(top8[::4, ::4])
         top = top8.astype(np.float32)
-        med = float(percentiles(top8[::4, ::4], 50.0)[0])
-        # |level - median| in half levels: integers again
-        spread = 1.4826 * 0.5 * float(percentiles(
-            np.abs(2 * top8[::4, ::4].astype(np.int16) - int(round(2 * med))).astype(np.uint8), 50.0)[0])
     else:
         img = small.astype(np.float32, copy=False)
         top = cv2.subtract(img, cv2.morphologyEx(img, cv2.MORPH_OPEN, disk))
-        sub = top[::4, ::4]
-        spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
+        spread = robust_spread(top[::4, ::4])
     sig = max(0.45 * rod_px, 0.7)
     blurred = cv2.GaussianBlur(top, (0, 0), sig)
     thr = max(6.0 * spread, 5.0 * noise, 2.0)

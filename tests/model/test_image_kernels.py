@@ -10,7 +10,7 @@ import pytest
 from model import DEFAULT_CONFIG
 from model.estimation import geometric as geo
 from model.estimation._image_kernels import profile_samples, segment_clearance
-from model.estimation.observe import NEAR_RODS_PX, percentiles, prepare, sample_bilinear
+from model.estimation.observe import NEAR_RODS_PX, percentiles, prepare, robust_spread, sample_bilinear
 from model.imaging.camera import default_cameras
 from model.imaging.twin import make_twin, twin_images
 
@@ -100,3 +100,14 @@ def test_percentiles_of_8_bit_levels_are_numpys():
     np.testing.assert_allclose(percentiles(skewed, qs), np.percentile(skewed, qs), rtol=0, atol=1e-9)
     f = rng.normal(size=101).astype(np.float32)  # other types: numpy's own
     np.testing.assert_array_equal(percentiles(f, qs), np.percentile(f, qs))
+
+
+def test_the_robust_spread_of_8_bit_levels_is_the_median_deviation_even_past_255_half_levels():
+    """30 % at 0, 40 % at 130, 30 % at 255: the deviations from the median (130) are 0, 125 and
+    130 levels, 260 half levels for the last (past an 8-bit count); the median deviation is 125."""
+    v = np.concatenate([np.zeros(30), np.full(40, 130), np.full(30, 255)]).astype(np.uint8)
+    assert robust_spread(v) == pytest.approx(1.4826 * 125.0)
+    rng = np.random.default_rng(6)
+    for _ in range(20):
+        w = rng.integers(0, 256, int(rng.integers(1, 500))).astype(np.uint8)
+        assert robust_spread(w) == pytest.approx(robust_spread(w.astype(np.float32)), abs=1e-9)
