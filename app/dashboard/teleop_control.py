@@ -38,6 +38,7 @@ from model.teleop import (
     fade,
     force_to_master,
     generated,
+    guard_gain,
     observe,
     offset_for,
     saturate,
@@ -274,7 +275,10 @@ class TeleopController:
             recent.popleft()
         produced = generated((e for _, e in recent), self._po.energy)
         active = sm.passivity and channel_active(self._po.energy, self.options)  # the target's own rule
-        self._guard = fade(self._guard, dt, on=not active)
+        # the guard's gain falls with the energy the channel produced, at once (the energy is
+        # continuous: so is the gain), and comes back at the fade's pace
+        gain = guard_gain(self._po.energy, self.options) if sm.passivity else 1.0
+        self._guard = min(gain, fade(self._guard, dt, on=True))
         informative, why = bool(msg.information.force), msg.information.reason  # the force stream's one rule
         F_m, C_m, _ = force_to_master(sm.mapping, msg.fused.force, msg.fused.covariance)
         if informative:

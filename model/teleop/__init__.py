@@ -5,7 +5,7 @@ into sphere targets and the sphere's force into the force the handle renders;
 :func:`passivity_step` (:mod:`.passivity`) is Hannaford & Ryu's time-domain passivity
 observer and controller on that force, run by a master at its own rate, on the one energy
 :func:`held_work` (the work of the force held over the master's period); :func:`observe`,
-:func:`active` and :func:`generated` are the server's observer and guard of the same energy; :func:`fade` ramps the force
+:func:`active`, :func:`guard_gain` and :func:`generated` are the server's observer and guard of the same energy; :func:`fade` ramps the force
 in and out.
 """
 
@@ -22,6 +22,9 @@ from .passivity import PassivityOptions as PassivityOptions
 from .passivity import active as active
 from .passivity import held_work as held_work
 from .passivity import generated as generated
+from .passivity import guard_gain as guard_gain
+from .passivity import GUARD_FROM as GUARD_FROM
+from .passivity import GUARD_TO as GUARD_TO
 from .passivity import observe as observe
 from .passivity import PassivityState as PassivityState
 from .passivity import passivity_step as passivity_step

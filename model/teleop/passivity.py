@@ -31,7 +31,8 @@ the robot's environment, delays included. The controller must act where the hand
 known without delay: in the master's own loop (1 kHz), :func:`passivity_step` each step. A
 damper driven by a velocity that arrives a round trip late is itself active, so the server does
 not damp: it observes the same energy from the work the master reports (:func:`observe`), and
-guards the channel when the energy falls below ``-threshold`` (a master that does not damp).
+guards the channel as the energy falls towards ``-threshold`` (a master that does not damp, or
+a force its damper cannot cancel: :func:`guard_gain`).
 
 Energy sign: ``E`` is what the operator has put into the channel [J].
 """
@@ -133,6 +134,29 @@ def active(energy: float, options: PassivityOptions) -> bool:
     """The channel has produced more than it was given, beyond the threshold: the server's guard
     fades the force out (the issue's target: the observer's energy never below ``-threshold``)."""
     return float(energy) < -options.threshold
+
+
+GUARD_FROM = 0.2
+"""The server's guard lowers the rendered force once the channel has produced this share of
+the threshold (:func:`guard_gain`)..."""
+GUARD_TO = 0.7
+"""... and holds it at zero from this share on: the rest of the threshold is the margin for the
+energy that the link's delay lets through after the gain fell (the force at the handle is a
+round trip behind the energy the server sees)."""
+
+
+def guard_gain(energy: float, options: PassivityOptions) -> float:
+    """The server guard's gain on the rendered force from the observer's ``energy`` [J]: 1 while
+    the channel has produced less than ``GUARD_FROM`` of the threshold, 0 from ``GUARD_TO`` of it
+    on, linear between. The force that produces energy at the handle fades with the energy it
+    produced, so the energy settles towards ``-GUARD_TO * threshold`` instead of crossing
+    ``-threshold`` before a guard that starts there has faded (a stale force pushing a moving
+    handle along: ``tests/model/test_teleop.py``). A master that damps keeps the energy above
+    zero, and the gain at 1."""
+    th = float(options.threshold)
+    if th <= 0.0:
+        return 1.0 if energy >= 0.0 else 0.0
+    return float(np.clip((float(energy) + GUARD_TO * th) / ((GUARD_TO - GUARD_FROM) * th), 0.0, 1.0))
 
 
 def generated(recent: Iterable[float], energy: float) -> float:

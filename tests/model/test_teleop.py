@@ -230,3 +230,59 @@ def test_the_energy_never_falls_below_the_threshold_for_random_operator_motions(
                                       k_hand=k_hand)
     assert s_on.minimum >= -opts.threshold
     assert np.all(np.abs(xs) < 0.05)  # no runaway
+
+
+def _stale_force_push(guard, *, force_n: float, speed: float, delay_s: float, duration_s: float = 1.5) -> float:
+    """A master that does not damp, its handle moving at ``speed`` [m/s] along a force of
+    ``force_n`` [N] that pushes it (a stale estimate): the lowest energy [J] when the server's
+    ``guard(energy, gain, dt) -> gain``, run every 10 ms on the energy the master reported
+    ``delay_s`` ago, sets the gain whose force reaches the handle ``delay_s`` later."""
+    dt_m, period = 1e-3, 0.01
+    lag = int(round(delay_s / dt_m))
+    energy, lowest, gain = 0.0, 0.0, 1.0
+    energies: list[float] = []
+    sent: list[float] = [1.0] * (lag + 1)  # the gain on the wire, one per master step
+    for n in range(int(duration_s / dt_m)):
+        energy -= held_work(np.array([force_n * sent[0], 0, 0]), np.array([speed * dt_m, 0, 0]))
+        lowest = min(lowest, energy)
+        energies.append(energy)
+        if n % int(period / dt_m) == 0:
+            seen = energies[max(0, len(energies) - 1 - lag)]
+            gain = guard(seen, gain, period)
+        sent = sent[1:] + [gain]
+    return lowest
+
+
+def test_the_guard_keeps_a_stale_force_on_a_moving_handle_above_the_threshold():
+    """The server's guard lowers the force as the channel produces energy: a 1 N force pushing a
+    handle along at 10 mm/s (10 mW), through 5 ms each way, leaves the energy above -1 mJ. A
+    guard that starts only at the threshold lets it pass (what the benchmark's wall saw after
+    the hung load: -1.2 mJ)."""
+    from model.teleop import GUARD_TO, guard_gain
+
+    opts = PassivityOptions()
+
+    def following(energy, gain, dt):
+        return min(guard_gain(energy, opts), fade(gain, dt, on=True))
+
+    def at_threshold(energy, gain, dt):
+        return fade(gain, dt, on=not active(energy, opts))
+
+    for force_n, speed in ((1.0, 0.01), (0.5, 0.02), (3.0, 0.003)):
+        lowest = _stale_force_push(following, force_n=force_n, speed=speed, delay_s=0.005)
+        assert -opts.threshold < lowest <= -0.9 * GUARD_TO * opts.threshold, (force_n, speed, lowest)
+    assert _stale_force_push(at_threshold, force_n=1.0, speed=0.01, delay_s=0.005) < -opts.threshold
+
+
+def test_the_guards_gain_follows_the_energy_produced():
+    from model.teleop import GUARD_FROM, GUARD_TO, guard_gain
+
+    opts = PassivityOptions()
+    th = opts.threshold
+    assert guard_gain(0.01, opts) == 1.0 and guard_gain(-GUARD_FROM * th, opts) == 1.0
+    assert guard_gain(-GUARD_TO * th, opts) == 0.0 and guard_gain(-5 * th, opts) == 0.0
+    mid = -0.5 * (GUARD_FROM + GUARD_TO) * th
+    assert guard_gain(mid, opts) == pytest.approx(0.5)
+    e = np.linspace(-th, 0.0, 101)
+    g = [guard_gain(x, opts) for x in e]
+    assert all(a <= b for a, b in zip(g, g[1:]))  # more energy produced, never more force

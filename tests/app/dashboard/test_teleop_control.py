@@ -178,22 +178,34 @@ def test_the_force_comes_back_scaled_in_the_masters_frame_with_its_band():
     assert np.allclose(out.force_n, [0.2, 0.0, -0.4]) and np.allclose(out.sd_n, [0.04, 0.02, 0.06])
 
 
-def test_the_server_guard_fades_the_force_once_the_energy_is_below_the_threshold():
+def test_the_server_guard_lowers_the_force_with_the_energy_the_channel_produced():
+    from model.teleop import GUARD_FROM, GUARD_TO
+
     rig = Rig()
     load = ForceBand(np.array([0.3, 0.0, 0.0]), np.eye(3) * 1e-4)
     rig.hand([0.0, 0.0, 0.0])
     for _ in range(int(FADE_S / PERIOD) + 2):
         _, out = rig.period(load)
     assert out.passivity.guard == 1.0 and not out.passivity.active
-    rig.session.work_total += 0.001  # exactly at the threshold: not yet active
+    th = out.passivity.threshold_j
     rig.session.work_reported = True
+    rig.session.work_total += GUARD_FROM * th  # produced a fifth of the threshold: the force as it is
     _, out = rig.period(load)
-    assert not out.passivity.active and out.passivity.guard == 1.0
+    assert out.passivity.guard == 1.0 and out.force_n[0] == pytest.approx(0.3)
+    rig.session.work_total += 0.5 * (GUARD_TO - GUARD_FROM) * th  # half way: half the force, at once
+    _, out = rig.period(load)
+    assert out.passivity.guard == pytest.approx(0.5) and out.force_n[0] == pytest.approx(0.15)
+    assert not out.passivity.active  # "active" is the target's own rule: below -threshold
     for _ in range(8):  # the master reports that the force pushes its handle along: energy out
         rig.session.work_total += 0.0005
         _, out = rig.period(load)
-    assert out.passivity.active and out.passivity.energy_j == pytest.approx(-0.005)
+    produced = (GUARD_FROM + 0.5 * (GUARD_TO - GUARD_FROM)) * th + 0.004
+    assert out.passivity.active and out.passivity.energy_j == pytest.approx(-produced)
     assert out.passivity.generated_j > out.passivity.threshold_j
-    for _ in range(int(FADE_S / PERIOD)):
+    assert out.passivity.guard == 0.0 and out.force_n[0] == 0.0
+    rig.session.work_total -= produced + 0.0005  # the operator puts energy back: the force returns at the fade's pace
+    _, out = rig.period(load)
+    assert 0.0 < out.passivity.guard <= PERIOD / FADE_S + 1e-9
+    for _ in range(int(FADE_S / PERIOD) + 1):
         _, out = rig.period(load)
-    assert out.passivity.guard < 0.5 and abs(out.force_n[0]) < 0.15
+    assert out.passivity.guard == 1.0 and out.force_n[0] == pytest.approx(0.3)
