@@ -3,7 +3,8 @@
 An :class:`Observation` holds, per camera, the grey image (float32), its background
 level and noise, and a coarse (1/``COARSE``) binary mask of the *thin* bright structures
 (the rods: bright pixels minus the morphological opening that keeps the thick arms and
-the sphere) with its distance transform, for the coarse geometric stage and the MI ROI.
+the sphere) with its distance transform (made when a stage first asks for it), for the coarse
+geometric stage, the global search and the MI ROI.
 Images come one per camera, in the calibration's order; colour is converted to grey.
 """
 
