@@ -518,6 +518,18 @@ def _nearest_on_polylines(x: np.ndarray, pix: np.ndarray):
     return tuple(best)
 
 
+def _coarse_nodes(mv: ModelView, ci: int, view: View) -> tuple[np.ndarray, np.ndarray]:
+    """Camera ``ci``'s model nodes (R M, 2) [px] and which of them the coarse terms count:
+    inside the image and away from the base clamps (at the arms)."""
+    pix = mv.pix[ci]
+    R, M = pix.shape[:2]
+    flat = pix.reshape(-1, 2)
+    cam = view.camera
+    inside = ((flat[:, 0] > 0) & (flat[:, 0] < cam.width - 1) & (flat[:, 1] > 0) & (flat[:, 1] < cam.height - 1))
+    inside[np.arange(R * M) % M < mv.sampling.subdivide] = False  # base clamp: at the arm
+    return flat, inside
+
+
 def coarse_residuals(mv: ModelView, obs: Observation, *, reverse_weight: float = 0.5,
                      cap: float = 300.0, reverse: bool = True, forward: bool = True,
                      jacobian: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
@@ -529,10 +541,7 @@ def coarse_residuals(mv: ModelView, obs: Observation, *, reverse_weight: float =
     for ci, view in enumerate(obs.views):
         pix = mv.pix[ci]
         R, M = pix.shape[:2]
-        flat = pix.reshape(-1, 2)
-        cam = view.camera
-        inside = ((flat[:, 0] > 0) & (flat[:, 0] < cam.width - 1) & (flat[:, 1] > 0) & (flat[:, 1] < cam.height - 1))
-        inside[np.arange(R * M) % M < mv.sampling.subdivide] = False  # base clamp: at the arm
+        flat, inside = _coarse_nodes(mv, ci, view)
         if forward:
             dt = np.minimum(sample_bilinear(view.coarse_dt, flat, view.coarse), cap)
             rs.append(np.where(inside, dt, 0.0))
@@ -565,10 +574,7 @@ def on_rods_fraction(mv: ModelView, obs: Observation) -> float:
     for ci, view in enumerate(obs.views):
         pix = mv.pix[ci]
         R, M = pix.shape[:2]
-        flat = pix.reshape(-1, 2)
-        cam = view.camera
-        inside = ((flat[:, 0] > 0) & (flat[:, 0] < cam.width - 1) & (flat[:, 1] > 0) & (flat[:, 1] < cam.height - 1))
-        inside[np.arange(R * M) % M < mv.sampling.subdivide] = False  # base clamp: at the arm
+        flat, inside = _coarse_nodes(mv, ci, view)
         mask = view.near_rods
         h, w = mask.shape
         c = np.rint((flat[inside] + 0.5) / view.coarse - 0.5).astype(np.int64)
