@@ -8,6 +8,7 @@ and the factory default. EEPROM items (below address 64) are writable only with 
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from enum import Enum
 
@@ -46,12 +47,25 @@ class ControlItem:
             raise ValueError(f"{self.name}: expected {self.size} bytes, got {len(data)}")
         return int.from_bytes(data, "little", signed=self.signed)
 
+    @property
+    def struct_code(self) -> str:
+        """The item's little-endian layout for :mod:`struct` (e.g. ``"h"``: 2 bytes, signed)."""
+        return _STRUCT_CODES[(self.size, self.signed)]
+
+    @property
+    def raw_bounds(self) -> tuple[int, int]:
+        """(lowest, highest) raw value its bytes hold (wider than the documented range)."""
+        bits = 8 * self.size
+        return (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if self.signed else (0, (1 << bits) - 1)
+
     def in_range(self, raw: int) -> bool:
         """Whether a raw value is within the item's documented range."""
         lo = self.minimum if self.minimum is not None else (-(1 << (8 * self.size - 1)) if self.signed else 0)
         hi = self.maximum if self.maximum is not None else ((1 << (8 * self.size - 1)) - 1 if self.signed else (1 << (8 * self.size)) - 1)
         return lo <= raw <= hi
 
+
+_STRUCT_CODES = {(1, False): "B", (2, False): "H", (4, False): "I", (1, True): "b", (2, True): "h", (4, True): "i"}
 
 TICKS_PER_REV = 4096
 RAD_PER_TICK = 2.0 * math.pi / TICKS_PER_REV
@@ -182,6 +196,38 @@ def items_span(first: str, last: str) -> tuple[int, int]:
     """(address, size) of the contiguous block from item ``first`` to item ``last``."""
     a, b = XM430_W210[first], XM430_W210[last]
     return a.address, b.address + b.size - a.address
+
+
+@dataclass(frozen=True)
+class BlockLayout:
+    """The items of one contiguous block (a sync read's answer) decoded in one :mod:`struct` call:
+    the control loop decodes such a block for every servo at every period."""
+
+    address: int
+    size: int
+    names: tuple[str, ...]
+    layout: struct.Struct
+
+    def decode(self, data: bytes) -> dict[str, int]:
+        """Raw value by item name from the block's bytes."""
+        if len(data) != self.size:
+            raise ValueError(f"block at {self.address}: expected {self.size} bytes, got {len(data)}")
+        return dict(zip(self.names, self.layout.unpack(data)))
+
+
+def block_layout(first: str, last: str) -> BlockLayout:
+    """The layout of the block from item ``first`` to item ``last`` (gaps skipped as padding)."""
+    address, size = items_span(first, last)
+    items = sorted((it for it in _ITEMS if address <= it.address < address + size), key=lambda it: it.address)
+    codes, names, at = ["<"], [], address
+    for it in items:
+        if it.address < at:
+            raise ValueError(f"{it.name} overlaps the item before it")
+        codes.append("x" * (it.address - at) + it.struct_code)
+        names.append(it.name)
+        at = it.address + it.size
+    codes.append("x" * (address + size - at))
+    return BlockLayout(address, size, tuple(names), struct.Struct("".join(codes)))
 
 
 def default_table(servo_id: int = 1, baud_value: int = 3) -> bytearray:

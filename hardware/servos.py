@@ -31,8 +31,8 @@ from .control_table import (
     VELOCITY_SCALE,
     VOLTAGE_SCALE,
     XM430_W210,
+    block_layout,
     describe_hardware_error,
-    items_span,
 )
 from .errors import CommError, EmergencyStopped, SafetyRefusal, ServoAlert
 from .joint_map import ServoSetup
@@ -40,7 +40,8 @@ from .loads import SafeRegion
 from .safety import SafetyLimits, check_goal, check_readings
 
 T = XM430_W210
-_STATE_ADDRESS, _STATE_SIZE = items_span("moving", "present_temperature")
+_STATE = block_layout("moving", "present_temperature")
+_STATE_ADDRESS, _STATE_SIZE = _STATE.address, _STATE.size
 _R = TypeVar("_R")
 
 
@@ -72,23 +73,17 @@ def decode_state(setup: ServoSetup, blocks: dict[int, bytes], timestamp: float) 
     """A :class:`JointState` from the sync-read blocks (Moving .. Present Temperature) by id."""
     q, vel, cur, tor, temp, volt, mov, ticks = ([] for _ in range(8))
     for joint in setup.joints:
-        raw = blocks[joint.servo_id]
-
-        def item(name: str) -> int:
-            it = T[name]
-            off = it.address - _STATE_ADDRESS
-            return it.decode(raw[off : off + it.size])
-
-        p = item("present_position")
-        c = item("present_current")
+        item = _STATE.decode(blocks[joint.servo_id])
+        p = item["present_position"]
+        c = item["present_current"]
         ticks.append(p)
         q.append(joint.to_angle(p))
-        vel.append(joint.to_velocity(item("present_velocity")))
+        vel.append(joint.to_velocity(item["present_velocity"]))
         cur.append(joint.direction * c * CURRENT_SCALE)
         tor.append(joint.to_torque(c, setup.torque_constant))
-        temp.append(float(item("present_temperature")))
-        volt.append(item("present_input_voltage") * VOLTAGE_SCALE)
-        mov.append(bool(item("moving")))
+        temp.append(float(item["present_temperature"]))
+        volt.append(item["present_input_voltage"] * VOLTAGE_SCALE)
+        mov.append(bool(item["moving"]))
     arr = lambda xs, dt=float: np.array(xs, dtype=dt)  # noqa: E731
     return JointState(timestamp, arr(q), arr(vel), arr(cur), arr(tor), arr(temp), arr(volt), arr(mov, bool),
                       arr(ticks, int))

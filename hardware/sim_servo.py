@@ -15,6 +15,7 @@ Torque off leaves the shaft where it is (the simulation has no back-drive).
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 
 import numpy as np
@@ -31,6 +32,7 @@ from .control_table import (
     XM430_W210,
     HardwareErrorBit,
     Memory,
+    block_layout,
     default_table,
 )
 from .sim_motion import Profile, plan, rest
@@ -46,6 +48,15 @@ OVERLOAD_DELAY = 0.5
 
 # status error numbers
 RESULT_FAIL, INSTRUCTION_ERROR, CRC_ERROR, DATA_RANGE, DATA_LENGTH, DATA_LIMIT, ACCESS = range(1, 8)
+
+_SLOTS: dict[str, tuple[int, struct.Struct, int, int]] = {
+    name: (it.address, struct.Struct("<" + it.struct_code), *it.raw_bounds) for name, it in T.items()}
+"""Each item's address, byte layout and raw range: the simulated bus reads and writes its
+table at every control period, three servos at a time."""
+
+_PRESENT = block_layout("realtime_tick", "present_temperature")
+"""The present-value items every update writes, packed in one call."""
+_PRESENT_BOUNDS = tuple(T[name].raw_bounds for name in _PRESENT.names)
 
 _TABLE_BYTES = 662
 """Addressable bytes (0..661, the indirect data area included)."""
@@ -97,14 +108,13 @@ class SimulatedServo:
 
     # ---------------------------------------------------------------- table access
     def get(self, name: str) -> int:
-        it = T[name]
-        return it.decode(bytes(self.table[it.address : it.address + it.size]))
+        address, layout, _, _ = _SLOTS[name]
+        return layout.unpack_from(self.table, address)[0]
 
     def _set(self, name: str, raw: int) -> None:
-        it = T[name]
-        lo = -(1 << (8 * it.size - 1)) if it.signed else 0
-        hi = (1 << (8 * it.size - 1)) - 1 if it.signed else (1 << (8 * it.size)) - 1
-        self.table[it.address : it.address + it.size] = it.encode(min(hi, max(lo, int(raw))))
+        """Write a raw value, held to what the item's bytes hold."""
+        address, layout, lo, hi = _SLOTS[name]
+        layout.pack_into(self.table, address, min(hi, max(lo, int(raw))))
 
     @property
     def load_torque(self) -> float:
@@ -213,20 +223,24 @@ class SimulatedServo:
         counts_v = v / (VELOCITY_SCALE * RAD_S_TO_TICKS_S)
         sd = self.params.current_noise_moving if v != 0 else self.params.current_noise_rest
         sensed = current + self.params.current_offset + sd * float(self._rng.standard_normal())
-        self._set("present_position", round(p))
-        self._set("present_velocity", round(counts_v))
-        self._set("present_current", round(sensed / CURRENT_SCALE))
-        self._set("present_pwm", round(885 * current / max(limit, 1e-9)))
-        self._set("velocity_trajectory", round(counts_v))
-        self._set("position_trajectory", round(p))
-        self._set("present_input_voltage", volts10)
-        self._set("present_temperature", round(temperature))
-        self._set("realtime_tick", int((now - self._t_boot) * 1000) % 32768)
         moving = abs(counts_v) > self.get("moving_threshold")
-        self._set("moving", int(moving))
         in_position = abs(self.get("goal_position") - p) < 1.0
         profiling = now < self.profile.t0 + self.profile.duration
-        self._set("moving_status", (0x30 if self.torque_on else 0) | (2 if profiling else 0) | int(in_position))
+        present = {
+            "realtime_tick": int((now - self._t_boot) * 1000) % 32768,
+            "moving": int(moving),
+            "moving_status": (0x30 if self.torque_on else 0) | (2 if profiling else 0) | int(in_position),
+            "present_pwm": round(885 * current / max(limit, 1e-9)),
+            "present_current": round(sensed / CURRENT_SCALE),
+            "present_velocity": round(counts_v),
+            "present_position": round(p),
+            "velocity_trajectory": round(counts_v),
+            "position_trajectory": round(p),
+            "present_input_voltage": volts10,
+            "present_temperature": round(temperature),
+        }
+        _PRESENT.layout.pack_into(self.table, _PRESENT.address, *(
+            min(hi, max(lo, int(present[name]))) for name, (lo, hi) in zip(_PRESENT.names, _PRESENT_BOUNDS)))
 
     # ------------------------------------------------------------------ commands
     def read(self, address: int, size: int) -> tuple[int, bytes]:

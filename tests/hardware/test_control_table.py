@@ -11,6 +11,7 @@ from hardware.control_table import (
     XM430_W210,
     HardwareErrorBit,
     Memory,
+    block_layout,
     default_table,
     describe_hardware_error,
     items_span,
@@ -68,6 +69,37 @@ def test_items_span_and_errors() -> None:
     assert items_span("present_current", "present_position") == (126, 10)
     text = describe_hardware_error(HardwareErrorBit.OVERLOAD | HardwareErrorBit.OVERHEATING)
     assert "overload" in text and "overheating" in text
+
+
+def test_a_block_layout_decodes_as_each_item_does() -> None:
+    """One struct call for a sync read's block gives what each item's own decode gives, gaps
+    between items skipped (Hardware Error Status to Goal PWM has reserved bytes after the status)."""
+    rng = np.random.default_rng(0)
+    for first, last in (("moving", "present_temperature"), ("hardware_error_status", "goal_pwm"),
+                        ("realtime_tick", "present_temperature")):
+        block = block_layout(first, last)
+        assert (block.address, block.size) == items_span(first, last)
+        for _ in range(50):
+            data = rng.integers(0, 256, block.size, dtype=np.uint8).tobytes()
+            values = block.decode(data)
+            assert values.keys() == {it.name for it in XM430_W210.values()
+                                     if block.address <= it.address < block.address + block.size}
+            for name, raw in values.items():
+                it = XM430_W210[name]
+                at = it.address - block.address
+                assert raw == it.decode(data[at: at + it.size]), name
+    with pytest.raises(ValueError, match="expected 25 bytes"):
+        block_layout("moving", "present_temperature").decode(b"\0" * 24)
+
+
+def test_raw_bounds_are_what_the_bytes_hold() -> None:
+    for it in XM430_W210.values():
+        lo, hi = it.raw_bounds
+        assert it.decode(it.encode(lo)) == lo and it.decode(it.encode(hi)) == hi
+        with pytest.raises(OverflowError):
+            it.encode(hi + 1)
+        with pytest.raises(OverflowError):
+            it.encode(lo - 1)
 
 
 def test_joint_map() -> None:
