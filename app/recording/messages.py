@@ -37,7 +37,7 @@ def ns(t_unix: float) -> int:
 
 
 def _vec(a: Any) -> list[float]:
-    return [float(x) for x in np.asarray(a, dtype=float).reshape(-1)]
+    return np.asarray(a, dtype=float).reshape(-1).tolist()
 
 
 def _stamp(t_unix: float):
@@ -47,11 +47,13 @@ def _stamp(t_unix: float):
     return fm.Timestamp(sec=t // 1_000_000_000, nsec=t % 1_000_000_000)
 
 
-def _quat(R: np.ndarray):
+def _quats(Rs: Sequence[np.ndarray]) -> list:
+    """Rotation matrices as foxglove quaternions, in one SciPy call (a call costs far more
+    than the rotations themselves, and the scene is recorded up to 30 times a second)."""
     import foxglove.messages as fm
 
-    x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
-    return fm.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
+    q = Rotation.from_matrix(np.asarray(Rs, dtype=float).reshape(-1, 3, 3)).as_quat()
+    return [fm.Quaternion(x=float(x), y=float(y), z=float(z), w=float(w)) for x, y, z, w in q]
 
 
 def _color(rgba):
@@ -143,25 +145,21 @@ def transforms_message(model, cameras: Sequence, t_unix: float) -> bytes:
     import foxglove.messages as fm
 
     stamp = _stamp(t_unix)
-    out = []
+    frames: list[tuple[str, np.ndarray, np.ndarray]] = []  # (child frame, origin, rotation)
     A, B = np.asarray(model.arm_A, dtype=float), np.asarray(model.arm_B, dtype=float)
     for i in range(len(A)):
         x = B[i] - A[i]
         x /= max(float(np.linalg.norm(x)), 1e-12)
         phi = math.atan2(A[i][1], A[i][0])
         y = np.array([-math.sin(phi), math.cos(phi), 0.0])
-        R = np.column_stack([x, y, np.cross(x, y)])
-        out.append(fm.FrameTransform(timestamp=stamp, parent_frame_id=T.WORLD_FRAME, child_frame_id=f"arm_{i + 1}",
-                                     translation=fm.Vector3(x=A[i][0], y=A[i][1], z=A[i][2]), rotation=_quat(R)))
-    p = np.asarray(model.platform_position, dtype=float)
-    out.append(fm.FrameTransform(timestamp=stamp, parent_frame_id=T.WORLD_FRAME, child_frame_id="platform",
-                                 translation=fm.Vector3(x=p[0], y=p[1], z=p[2]),
-                                 rotation=_quat(model.R_world_platform)))
+        frames.append((f"arm_{i + 1}", A[i], np.column_stack([x, y, np.cross(x, y)])))
+    frames.append(("platform", np.asarray(model.platform_position, dtype=float), np.asarray(model.R_world_platform)))
     for cam in cameras:
-        c = np.asarray(cam.center_world, dtype=float)
-        out.append(fm.FrameTransform(timestamp=stamp, parent_frame_id=T.WORLD_FRAME,
-                                     child_frame_id=T.camera_frame(cam.name), translation=fm.Vector3(x=c[0], y=c[1], z=c[2]),
-                                     rotation=_quat(np.asarray(cam.R_cam_world).T)))
+        frames.append((T.camera_frame(cam.name), np.asarray(cam.center_world, dtype=float),
+                       np.asarray(cam.R_cam_world).T))
+    out = [fm.FrameTransform(timestamp=stamp, parent_frame_id=T.WORLD_FRAME, child_frame_id=child,
+                             translation=fm.Vector3(x=float(c[0]), y=float(c[1]), z=float(c[2])), rotation=q)
+           for (child, c, _), q in zip(frames, _quats([R for _, _, R in frames]))]
     return fm.FrameTransforms(transforms=out).encode()
 
 

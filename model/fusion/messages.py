@@ -42,11 +42,11 @@ MESSAGE_TYPE = "force"
 
 
 def _vec(a) -> list[float]:
-    return [float(x) for x in np.asarray(a, dtype=float).reshape(-1)]
+    return np.asarray(a, dtype=float).reshape(-1).tolist()
 
 
 def _mat(a) -> list[list[float]]:
-    return [[float(x) for x in row] for row in np.asarray(a, dtype=float).reshape(3, 3)]
+    return np.asarray(a, dtype=float).reshape(3, 3).tolist()
 
 
 def _finite_or_none(x: float | None) -> float | None:
@@ -175,8 +175,13 @@ class ForceMessage:
                 "servo_model": self.servo_model.to_dict()}
 
     def to_json(self) -> str:
-        """Compact JSON (NaN never appears: a non-finite number is an error of the producer)."""
-        return json.dumps(self.to_dict(), separators=(",", ":"), allow_nan=False)
+        """Compact JSON (NaN never appears: a non-finite number is an error of the producer).
+        Made once: the stream's clients and a recording send the same text."""
+        text = self.__dict__.get("_json")
+        if text is None:
+            text = json.dumps(self.to_dict(), separators=(",", ":"), allow_nan=False)
+            object.__setattr__(self, "_json", text)
+        return text
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ForceMessage:
