@@ -25,7 +25,8 @@ its 1 ms steps when this process runs late, as a real device's real-time loop do
 - ``wall``: a spring wall (1000 N/m) 3 mm in +x; the hand pushes 8 mm into it (force scale 3),
   holds, comes back: with the passivity controller, and without it (baseline): the observer's
   energy, the handle's oscillation while it holds in contact, the rendered force against the
-  true one.
+  true one. Both again with an untared force tracking run on (the only vision estimate away
+  from a reference's joints): the rendered force in contact and how often it was informative.
 - ``silent``: the master stops sending mid-motion (the socket open): when the robot's
   setpoint stops changing, when the force has faded; then it goes on (re-anchored, no jump).
 - ``disconnect``: the same with the socket closed (watched through ``WS /api/state/ws``).
@@ -594,9 +595,21 @@ def case_wall(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]
     gap, depth, k_wall, force_scale = 0.003, 0.008, 1000.0, 3.0
     wall_body = {"point_m": (p_home + [gap, 0, 0]).tolist(), "normal": [-1.0, 0.0, 0.0], "stiffness_n_m": k_wall}
     t_in, t_hold = 1.5, (2.0 if quick else 3.0)
-    for passivity in (True, False):
+    variants = (("passivity_on", True, False), ("passivity_off", False, False),
+                ("vision_passivity_on", True, True), ("vision_passivity_off", False, True))
+    for key, passivity, vision in variants:
         _home(server)
         server.ok("PUT", "/api/simulation/wall", wall_body)
+        track = None
+        if vision:  # untared force tracking at the present joints: the only vision away from a reference
+            track = server.ok("POST", "/api/estimations", {"kind": "force", "options": {
+                "track": True, "tare": False, "duration_s": 2 * t_in + t_hold + 30.0}})
+            t_wait = time.monotonic()
+            while time.monotonic() - t_wait < 30:
+                st = server.state()
+                if st["force_sources"] and st["force_sources"]["vision"] is not None:
+                    break
+                time.sleep(0.2)
         mapping = {"force_scale": force_scale, "force_limit_n": 5.0, "passivity": passivity}
         master, t_engage = _engaged_master(server, mapping, passivity=passivity)
 
@@ -614,6 +627,10 @@ def case_wall(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]
         master.run(hand, 2 * t_in + t_hold + 0.5)
         t_end = time.monotonic()
         server.ok("DELETE", "/api/simulation/wall")
+        rate = None
+        if track is not None:
+            rate = server.ok("GET", f"/api/estimations/{track['id']}").get("rate_hz")
+            server.request("DELETE", f"/api/estimations/{track['id']}")
         wall = SpringWall.make(wall_body["point_m"], wall_body["normal"], k_wall)
         forces = master.forces(t0, t_end)
         energy = np.array([m["passivity"]["energy_j"] for _, m in forces])
@@ -624,15 +641,19 @@ def case_wall(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]
         hold = (st >= t0 + t_in + 0.5) & (st <= t0 + t_in + t_hold)
         xh = sx[hold, 0]
         vh = np.diff(xh) / np.maximum(np.diff(st[hold]), 1e-4)
-        errs, contact = [], []
+        errs, contact, rendered, informed = [], [], [], []
         for _, m in forces:
             _, f_true = truth.at(np.asarray(m["q_rad"]), np.zeros(3), wall)
             in_hold = t0 + t_in + 0.5 <= m["t"] <= t0 + t_in + t_hold
             if in_hold:
                 errs.append(float(np.linalg.norm(np.asarray(m["force_n"]) / force_scale - f_true)))
                 contact.append(float(np.linalg.norm(f_true)))
-        key = "passivity_on" if passivity else "passivity_off"
+                rendered.append(np.asarray(m["force_n"], float) / force_scale)
+                informed.append(bool(m["information"]["force"]))
         out[key] = {
+            "vision": vision, "vision_rate_hz": rate,
+            "rendered_in_contact_n": np.mean(rendered, axis=0).tolist() if rendered else None,
+            "information_fraction_in_contact": float(np.mean(informed)) if informed else None,
             "energy_min_j": float(energy.min()) if energy.size else None, "threshold_j": threshold,
             "master_energy_min_j": master.po.minimum, "master_dissipated_j": master.po.dissipated,
             "periods_below_threshold": int(np.sum(energy < -threshold)),
@@ -802,6 +823,17 @@ def _verdict(r: dict[str, Any]) -> dict[str, Any]:
                                                 "met": w["periods_below_threshold"] == 0}
         v["wall_handle_p2p_in_contact_m"] = {"value": w["handle_p2p_in_contact_m"],
                                              "without_passivity": r["wall"]["passivity_off"]["handle_p2p_in_contact_m"]}
+        wv = r["wall"].get("vision_passivity_on")
+        if wv is not None:  # the contact felt: untared vision at the present joints, fused
+            v["wall_with_vision"] = {
+                "energy_min_j": wv["energy_min_j"], "periods_below_threshold": wv["periods_below_threshold"],
+                "met": wv["periods_below_threshold"] == 0,
+                "handle_p2p_in_contact_m": wv["handle_p2p_in_contact_m"],
+                "true_force_in_contact_n": wv["true_force_in_contact_n"],
+                "rendered_in_contact_n": wv["rendered_in_contact_n"],
+                "rendered_error_mean_n": wv["rendered_error_mean_n"],
+                "information_fraction_in_contact": wv["information_fraction_in_contact"],
+                "without_passivity_handle_p2p_m": r["wall"]["vision_passivity_off"]["handle_p2p_in_contact_m"]}
     holds = [r[c]["robot_holds_after_s"] for c in ("silent", "disconnect") if c in r]
     if holds:
         v["hold_s"] = {"value": max(holds), "target": TARGETS["hold_s"], "met": max(holds) <= TARGETS["hold_s"]}
