@@ -167,16 +167,26 @@ class VisionMeasurement:
     reliable: bool = True
     message: str = ""
     tared: bool = True
-    """Measured against an unloaded reference: ``z = f + w``; untared: ``z = f + b + w``, ``b``
-    the model's static mismatch (a state)."""
+    """Measured against an unloaded reference (or the tare map): ``z = f + w``; untared:
+    ``z = f + b + w``, ``b`` the model's static mismatch (a state)."""
+    tare: str = ""
+    """``"reference"``, ``"map"`` or ``"none"`` ('' from ``tared``)."""
+
+    def __post_init__(self) -> None:
+        if not self.tare:
+            object.__setattr__(self, "tare", "reference" if self.tared else "none")
 
 
-def vision_measurement(estimate, time: float, options: FusionOptions | None = None) -> VisionMeasurement:
+def vision_measurement(estimate, time: float, options: FusionOptions | None = None, *,
+                       tare_map=None) -> VisionMeasurement:
     """A :class:`VisionMeasurement` from a ``model.estimation.ForceEstimate`` captured at ``time``.
 
     Components with zero variance (held fixed, e.g. fx, fy of an fz-only estimate) are not
     measured. A tared estimate's floor is added to its covariance; an untared one's mismatch
-    is the filter's bias state.
+    is the filter's bias state, unless ``tare_map`` (:class:`model.estimation.tare_map.TareMap`)
+    covers its joints: then the map's ``b(q)`` is taken off, and its covariance is the map's
+    variance there plus a survey estimate's noise (the estimate's own covariance holds the
+    mismatch the map has measured), with the tared floor.
     """
     o = options or FusionOptions()
     f = np.asarray(estimate.force, dtype=float).reshape(3)
@@ -185,12 +195,22 @@ def vision_measurement(estimate, time: float, options: FusionOptions | None = No
     comps = tuple(int(i) for i in range(3) if cov[i, i] > 0) if estimate.covariance is not None else (0, 1, 2)
     if not comps:
         comps = (0, 1, 2)
-    if estimate.tared:
+    tare = "reference" if estimate.tared else "none"
+    q = getattr(estimate, "q", None)
+    if (not estimate.tared and tare_map is not None and q is not None and np.all(np.isfinite(q))
+            and tare_map.covers(q)):
+        b, var = tare_map.predict(q)
+        measured = np.zeros(3, bool)
+        measured[list(comps)] = True
+        f = np.where(measured, f - b, f)
+        cov = np.diag(np.where(measured, var + tare_map.noise_sd**2, 0.0))
+        tare = "map"
+    if tare != "none":
         cov = cov + o.vision_floor_tared**2 * np.eye(3)
     ok = bool(estimate.converged and estimate.reliable and np.all(np.isfinite(f[list(comps)]))
               and np.all(np.isfinite(cov)))
     return VisionMeasurement(float(time), f, cov, comps, ok, "" if ok else (estimate.message or "unreliable"),
-                             bool(estimate.tared))
+                             tare != "none", tare)
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,7 +328,8 @@ class ForceFusion:
         if v.time < self._history[0].time:
             return self._reject(f"too old ({self._t - v.time:.3f} s, history {self.options.history_s} s)")
         if v.time > self._t:  # captured after the latest reading (clocks apart): fuse it now
-            v = VisionMeasurement(self._t, v.force, v.covariance, v.components, v.reliable, v.message, v.tared)
+            v = VisionMeasurement(self._t, v.force, v.covariance, v.components, v.reliable, v.message, v.tared,
+                                  v.tare)
         entries = list(self._history)
         k = max(i for i, e in enumerate(entries) if e.time <= v.time)  # fuse after entry k
         base = entries[k]

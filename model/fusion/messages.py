@@ -6,7 +6,8 @@ One message per servo reading (the control rate), for a haptic master and for th
      "fused":    {"force_n": [fx, fy, fz], "sd_n": [...], "covariance_n2": [[...], [...], [...]]},
      "currents": {"force_n": [...], "sd_n": [...], "covariance_n2": [...], "moving": [b, b, b]} | null,
      "vision":   {"force_n": [...], "sd_n": [...], "covariance_n2": [...], "t_capture": ..., "age_s": ...,
-                  "components": [0, 1, 2], "tared": b, "accepted": b, "reason": "..."} | null,
+                  "components": [0, 1, 2], "tared": b, "tare": "reference" | "map" | "none",
+                  "accepted": b, "reason": "..."} | null,
      "sources": ["currents", "vision"], "vision_age_s": 0.21 | null, "q_rad": [q1, q2, q3],
      "information": {"force": true | false, "reason": "..."},
      "servo_model": {"calibrated": true | false, "source": "..."}}
@@ -16,7 +17,8 @@ One message per servo reading (the control rate), for a haptic master and for th
 receipt wall time minus ``wall_time``, clocks synchronised). ``fused`` is the Kalman
 filter's estimate; ``currents`` the force from this reading's currents alone (friction band
 included in its covariance); ``vision`` the latest vision estimate received (``accepted``:
-fused; ``reason`` why not). ``sources``: what the fused estimate rests on since the previous
+fused; ``reason`` why not; ``tare``: what it was measured against, the unloaded reference at its
+joints, the tare map at the present ones, or nothing). ``sources``: what the fused estimate rests on since the previous
 message. Bands: ``sd_n`` (1 sd per component), or the full covariance.
 
 ``information`` is the verdict a display must follow (:func:`force_verdict`, the one rule):
@@ -128,6 +130,13 @@ class VisionReport:
     accepted: bool
     """Fused by the filter."""
     reason: str
+    tare: str = ""
+    """What it was measured against: ``"reference"`` (the unloaded reference at its joints),
+    ``"map"`` (the tare map at the present joints) or ``"none"``; '' from ``tared``."""
+
+    def __post_init__(self) -> None:
+        if not self.tare:
+            object.__setattr__(self, "tare", "reference" if self.tared else "none")
     """Why it was not fused ('' when it was)."""
 
 
@@ -165,7 +174,7 @@ class ForceMessage:
         if self.vision is not None:
             v = self.vision
             vis = {**v.band.to_dict(), "t_capture": float(v.t_capture), "age_s": float(self.t - v.t_capture),
-                   "components": [int(i) for i in v.components], "tared": bool(v.tared),
+                   "components": [int(i) for i in v.components], "tared": bool(v.tared), "tare": v.tare,
                    "accepted": bool(v.accepted), "reason": v.reason}
         return {"type": MESSAGE_TYPE, "seq": int(self.seq), "t": float(self.t),
                 "wall_time": _finite_or_none(self.wall_time), "frame": "world",
@@ -193,7 +202,7 @@ class ForceMessage:
         if d.get("vision") is not None:
             v = d["vision"]
             vis = VisionReport(band(v), float(v["t_capture"]), tuple(v["components"]), bool(v["tared"]),
-                               bool(v["accepted"]), str(v["reason"]))
+                               bool(v["accepted"]), str(v["reason"]), str(v.get("tare", "")))
         cur = d.get("currents")
         info, servo = d["information"], d["servo_model"]
         return cls(int(d["seq"]), float(d["t"]), d.get("wall_time"), band(d["fused"]),
@@ -236,7 +245,7 @@ FORCE_MESSAGE_SCHEMA: dict[str, Any] = {
                            "reason": {"type": "string", "description": "why they do not ('' when they do)"}}}]},
         "vision": {"oneOf": [{"type": "null"}, {
             "type": "object",
-            "required": [*_BAND, "t_capture", "age_s", "components", "tared", "accepted", "reason"],
+            "required": [*_BAND, "t_capture", "age_s", "components", "tared", "tare", "accepted", "reason"],
             "additionalProperties": False,
             "properties": {**_BAND,
                            "t_capture": {"type": "number", "description": "capture time of the frames [s]"},
@@ -244,6 +253,9 @@ FORCE_MESSAGE_SCHEMA: dict[str, Any] = {
                            "components": {"type": "array", "items": {"enum": [0, 1, 2]}, "minItems": 1,
                                           "maxItems": 3, "description": "components measured (fz alone: [2])"},
                            "tared": {"type": "boolean"},
+                           "tare": {"enum": ["reference", "map", "none"],
+                                    "description": "measured against the unloaded reference at its joints, the "
+                                                   "tare map at the present joints, or nothing (untared)"},
                            "accepted": {"type": "boolean", "description": "fused by the filter"},
                            "reason": {"type": "string", "description": "why it was not fused"}}}]},
         "sources": {"type": "array", "items": {"enum": ["currents", "vision"]}, "uniqueItems": True},

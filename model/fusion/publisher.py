@@ -48,8 +48,11 @@ class ForcePublisher:
     """
 
     def __init__(self, config: RobotConfig, calibration: ServoCalibration | None = None, *,
-                 options: FusionOptions | None = None, fuse_uncalibrated: bool = False) -> None:
+                 options: FusionOptions | None = None, fuse_uncalibrated: bool = False, tare_map=None) -> None:
         self.config = config
+        self.tare_map = tare_map
+        """A :class:`model.estimation.tare_map.TareMap`: untared vision estimates at joints it covers
+        are tared by it (None: they carry the model's mismatch, the filter's bias state)."""
         self.calibration = calibration or nominal_calibration()
         self.servo_model = ServoModel(self.calibration.calibrated, self.calibration.source)
         options = options or FusionOptions()
@@ -127,12 +130,12 @@ class ForcePublisher:
     def add_vision(self, estimate, capture_time: float) -> bool:
         """A vision force estimate (``model.estimation.ForceEstimate``) of frames captured at
         ``capture_time`` (same clock as the readings); True if the filter fused it."""
-        v: VisionMeasurement = vision_measurement(estimate, capture_time, self.options)
+        v: VisionMeasurement = vision_measurement(estimate, capture_time, self.options, tare_map=self.tare_map)
         ok = self.fusion.add_vision(v)
         # as a measurement of the force: an untared estimate's band includes the model's mismatch (the filter's b)
         cov = v.covariance if v.tared else v.covariance + self.options.vision_floor_untared**2 * np.eye(3)
         self._vision = VisionReport(ForceBand(v.force, cov), float(capture_time), v.components,
-                                    bool(estimate.tared), ok, "" if ok else self.fusion.estimate().vision_rejected)
+                                    bool(v.tared), ok, "" if ok else self.fusion.estimate().vision_rejected, v.tare)
         return ok
 
     def _message(self, time, wall_time, q, band, moving, fused, currents_reason: str = "") -> ForceMessage:

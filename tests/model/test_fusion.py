@@ -20,6 +20,7 @@ from model.fusion import (
     FusionOptions,
     VisionMeasurement,
     VisionReport,
+    vision_measurement,
 )
 
 # d(servo torques)/d(force) of the default robot at q = (15, 30, 20) deg [m]
@@ -311,3 +312,40 @@ def test_currents_that_say_nothing_of_the_force_do_not_keep_a_vision_estimate_na
         assert out.std.max() > 0.3  # the 2-sd band is wider than the 0.3 N it held: no claim
     else:
         assert out.std.max() < 0.05 and abs(out.force[2] + 0.3) < 0.05
+
+
+def _untared(force, q, sd=0.1):
+    """An untared vision estimate as the estimator gives it (its covariance holding the mismatch)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(force=np.asarray(force, float), covariance=sd**2 * np.eye(3), tared=False, converged=True,
+                           reliable=True, message="", q=np.asarray(q, float))
+
+
+def test_the_tare_map_tares_untared_vision_where_it_covers_the_joints() -> None:
+    """An untared estimate reads f + b(q): with a map of b the filter takes off b(q) and
+    measures f to the map's band there (the contact felt away from any reference); off the map
+    the estimate stays untared, its mismatch the filter's bias state."""
+    from model.estimation.tare_map import fit_tare_map, survey_joints
+
+    q = survey_joints(np.radians([20.0] * 3), np.radians([40.0] * 3), 3)
+    bias = np.array([0.07, -0.15, -0.02]) + 0.02 * np.sin(3 * q)  # smooth, tens of mN about 0.1 N
+    tmap = fit_tare_map(q, bias + 0.001 * np.random.default_rng(0).standard_normal(q.shape))
+    at = np.radians([31.0, 26.0, 35.0])
+    b_at = np.array([0.07, -0.15, -0.02]) + 0.02 * np.sin(3 * at)
+    f_true = np.array([-0.9, 0.0, 0.0])
+    v = vision_measurement(_untared(f_true + b_at, at), 1.0, tare_map=tmap)
+    assert v.tare == "map" and v.tared
+    assert np.allclose(v.force, f_true, atol=0.01)
+    assert np.all(np.sqrt(np.diag(v.covariance)) < 0.02)  # the map's band, not the estimate's 0.1 N
+    ff = ForceFusion()
+    t = 0.0
+    for k in range(200):
+        t += DT
+        _static(ff, t, np.zeros(3))
+        if k % 20 == 0:
+            assert ff.add_vision(vision_measurement(_untared(f_true + b_at, at), t, tare_map=tmap))
+    est = ff.estimate()
+    assert np.allclose(est.force, f_true, atol=0.01) and np.all(est.std < 0.02)
+    far = vision_measurement(_untared(f_true + b_at, np.radians([80.0, 80.0, 80.0])), 1.0, tare_map=tmap)
+    assert far.tare == "none" and not far.tared and np.allclose(far.force, f_true + b_at)
