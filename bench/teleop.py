@@ -25,8 +25,9 @@ its 1 ms steps when this process runs late, as a real device's real-time loop do
 - ``wall``: a spring wall (1000 N/m) 3 mm in +x; the hand pushes 8 mm into it (force scale 3),
   holds, comes back: with the passivity controller, and without it (baseline): the observer's
   energy, the handle's oscillation while it holds in contact, the rendered force against the
-  true one. Both again with an untared force tracking run on (the only vision estimate away
-  from a reference's joints): the rendered force in contact and how often it was informative.
+  true one. Both again with an untared force tracking run on, tared by a tare map surveyed
+  about the home pose first (``trirod tare-map survey``'s procedure): the rendered force in
+  contact against the true one, how often it was informative, the passivity figures.
 - ``silent``: the master stops sending mid-motion (the socket open): when the robot's
   setpoint stops changing, when the force has faded; then it goes on (re-anchored, no jump).
 - ``disconnect``: the same with the socket closed (watched through ``WS /api/state/ws``).
@@ -599,9 +600,11 @@ def case_wall(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]
                 ("vision_passivity_on", True, True), ("vision_passivity_off", False, True))
     for key, passivity, vision in variants:
         _home(server)
+        if vision and "tare_map" not in out:
+            out["tare_map"] = _survey_tare_map(server, quick)
         server.ok("PUT", "/api/simulation/wall", wall_body)
         track = None
-        if vision:  # untared force tracking at the present joints: the only vision away from a reference
+        if vision:  # untared force tracking at the present joints, tared by the map
             track = server.ok("POST", "/api/estimations", {"kind": "force", "options": {
                 "track": True, "tare": False, "duration_s": 2 * t_in + t_hold + 30.0}})
             t_wait = time.monotonic()
@@ -671,7 +674,22 @@ def case_wall(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]
             f"{r['handle_p2p_in_contact_m'] * 1e3:.3f} mm, contact {r['true_force_in_contact_n']:.3f} N, "
             f"rendered error {r['rendered_error_mean_n'] * 1e3:.1f} mN")
     out["wall"] = {"gap_m": gap, "depth_m": depth, "stiffness_n_m": k_wall, "force_scale": force_scale}
+    server.request("DELETE", "/api/tare-map")
     return out
+
+
+def _survey_tare_map(server: ServeProcess, quick: bool) -> dict[str, Any]:
+    """``trirod tare-map survey``'s procedure about the home pose (the robot unloaded, no wall):
+    3^3 poses over +-6 deg (quick: 2^3), the map then the server's."""
+    from app.cli.record import ApiClient
+    from app.cli.tare_map import grid_about, survey
+
+    api = ApiClient(server.url, None)
+    t0 = time.monotonic()
+    points = survey(api, grid_about(api, 6.0, 2 if quick else 3))
+    kept = api.call("PUT", "/api/tare-map", json={"points": points, "source": "bench teleop"}).json()
+    _home(server)
+    return {"poses": len(points), "survey_s": time.monotonic() - t0, "map": kept}
 
 
 def case_silent(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, Any]:

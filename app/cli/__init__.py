@@ -25,6 +25,7 @@ COMMANDS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("app.cli.design", ("design",)),
     ("app.cli.serve", ("serve",)),
     ("app.cli.record", ("record",)),
+    ("app.cli.tare_map", ("tare-map",)),
     ("app.cli.replay", ("replay",)),
     ("app.cli.hardware", ("sim-servos", "servo")),
     ("app.cli.vision", ("calibrate", "dataset")),

@@ -39,12 +39,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
-class _Api:
-    def __init__(self, url: str, token: str | None) -> None:
+class ApiClient:
+    """The dashboard's REST API for the command-line clients: one error sentence for a failed call."""
+
+    def __init__(self, url: str, token: str | None, *, client=None) -> None:
+        """``client``: an ``httpx.Client`` to use instead of a new one (a test's app client)."""
         import httpx
 
         headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self.client = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=30.0)
+        self.client = client if client is not None else httpx.Client(base_url=url.rstrip("/"), headers=headers,
+                                                                      timeout=30.0)
         self.httpx = httpx
 
     def call(self, method: str, path: str, **kw):
@@ -72,7 +76,7 @@ def _run(args: argparse.Namespace) -> int:
         body["max_bytes"] = int(args.max_mb * 1024 * 1024)
     if args.jpeg_quality is not None:
         body["jpeg_quality"] = int(args.jpeg_quality)
-    api = _Api(args.url, args.token or os.environ.get("TRIROD_TOKEN"))
+    api = ApiClient(args.url, args.token or os.environ.get("TRIROD_TOKEN"))
     rec = api.call("POST", "/api/recordings", json=body).json()
     rid = rec["id"]
     print(f"trirod record: recording {rid} on {args.url} ({args.duration:g} s at most; Ctrl-C stops it)",

@@ -60,6 +60,7 @@ class ForceStream:
         self.hub = hub
         self.control_rate_hz = float(control_rate_hz)
         self._calibration = calibration
+        self._tare_map = None
         self._publisher = ForcePublisher(config, calibration)
         self._config = config
         self._vision: queue.Queue = queue.Queue()
@@ -73,13 +74,24 @@ class ForceStream:
         """Callables ``f(message)`` run in the control thread with every message (a recorder,
         the teleoperation's force channel); they must be quick and must not raise."""
 
+    @property
+    def tare_map(self):
+        """The :class:`model.estimation.tare_map.TareMap` untared vision is tared by (None: none)."""
+        return self._tare_map
+
+    def set_tare_map(self, tare_map) -> None:
+        """Use ``tare_map`` (or none) for the vision estimates from now on (any thread: the control
+        thread reads the publisher's attribute once per estimate)."""
+        self._tare_map = tare_map
+        self._publisher.tare_map = tare_map
+
     # ------------------------------------------------------------------ the control thread
     def on_reading(self, reading: ServoReading, _part=None) -> None:
         """One servo reading (called by the motion service each period, after a good read)."""
         config = self.hub.setup.config
         if config is not self._config:  # a model calibration was applied: its model from now on
             self._config = config
-            self._publisher = ForcePublisher(config, self._calibration)
+            self._publisher = ForcePublisher(config, self._calibration, tare_map=self._tare_map)
         try:
             while True:
                 estimate, t_capture = self._vision.get_nowait()

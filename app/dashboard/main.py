@@ -28,10 +28,10 @@ from model.errors import InvalidRequest, TriRodError
 
 from app.version import package_version
 
-from . import viser_proxy
+from . import tare_maps, viser_proxy
 from .access import SAFE_METHODS, AccessGuard, AccessRule
 from .api.routes import calibration, cameras, estimations, force, health, joints, platform, simulation, state, stop
-from .api.routes import asyncapi, camera_calibration, model_calibration, recordings, replay, teleop
+from .api.routes import asyncapi, camera_calibration, model_calibration, recordings, replay, tare_map, teleop
 from .calibration import CalibrationService
 from .calibration_sessions import CalibrationSessions
 from .force import ForceStream
@@ -110,6 +110,9 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
         app.state.previews = previews
         app.state.runs = runs
         app.state.force = force_stream
+        app.state.tare_map = tare_maps.load(settings.data_dir)  # the map a survey left, if any
+        if app.state.tare_map is not None:
+            force_stream.set_tare_map(app.state.tare_map.map)
         app.state.teleop = teleop_service
         app.state.recorder = recorder
         app.state.calibration = CalibrationService(hub, previews, settings.saved_calibration_path,
@@ -174,6 +177,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     app.state.viser_port = None
     app.state.started = False
     app.state.replay = None
+    app.state.tare_map = None
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -187,7 +191,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
     _install_error_handlers(app)
     for module in (health, state, joints, platform, estimations, cameras, calibration, stop, simulation, force):
         app.include_router(module.router)
-    for module in (camera_calibration, model_calibration, recordings, replay, asyncapi, teleop):
+    for module in (camera_calibration, model_calibration, recordings, replay, asyncapi, teleop, tare_map):
         app.include_router(module.router)
     app.include_router(proxy)
 

@@ -89,6 +89,10 @@ class FusionOptions:
     """Sd of an untared vision estimate's bias [N] (the model's static mismatch): a state of
     the filter (``b``), the same from frame to frame at one pose, so that averaging untared
     estimates never narrows the band below it."""
+    vision_map_scale_sd: float = 0.03
+    """Relative sd of a force tared by the tare map [-]: the map knows the unloaded robot's
+    mismatch only; what grows with the load (the rods' stiffness, the model's geometry under
+    deflection) stays (on the perturbed twin 2 % at the spring wall's 1 N, up to 5 % below 0.6 N)."""
     vision_bias_length: float = 0.3
     """Joint motion [rad] over which an untared estimate's bias decorrelates (a Gauss-Markov
     process in the joints' path length, stationary sd ``vision_floor_untared``)."""
@@ -185,8 +189,8 @@ def vision_measurement(estimate, time: float, options: FusionOptions | None = No
     measured. A tared estimate's floor is added to its covariance; an untared one's mismatch
     is the filter's bias state, unless ``tare_map`` (:class:`model.estimation.tare_map.TareMap`)
     covers its joints: then the map's ``b(q)`` is taken off, and its covariance is the map's
-    variance there plus a survey estimate's noise (the estimate's own covariance holds the
-    mismatch the map has measured), with the tared floor.
+    variance there, a survey estimate's noise (the estimate's own covariance holds the mismatch
+    the map has measured) and ``vision_map_scale_sd`` of the force, with the tared floor.
     """
     o = options or FusionOptions()
     f = np.asarray(estimate.force, dtype=float).reshape(3)
@@ -203,7 +207,8 @@ def vision_measurement(estimate, time: float, options: FusionOptions | None = No
         measured = np.zeros(3, bool)
         measured[list(comps)] = True
         f = np.where(measured, f - b, f)
-        cov = np.diag(np.where(measured, var + tare_map.noise_sd**2, 0.0))
+        scale = o.vision_map_scale_sd * float(np.linalg.norm(f[measured]))
+        cov = np.diag(np.where(measured, var + tare_map.noise_sd**2 + scale**2, 0.0))
         tare = "map"
     if tare != "none":
         cov = cov + o.vision_floor_tared**2 * np.eye(3)

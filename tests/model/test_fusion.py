@@ -324,7 +324,8 @@ def _untared(force, q, sd=0.1):
 
 def test_the_tare_map_tares_untared_vision_where_it_covers_the_joints() -> None:
     """An untared estimate reads f + b(q): with a map of b the filter takes off b(q) and
-    measures f to the map's band there (the contact felt away from any reference); off the map
+    measures f to the map's band there and 3 % of the force (the contact felt away from any
+    reference); off the map
     the estimate stays untared, its mismatch the filter's bias state."""
     from model.estimation.tare_map import fit_tare_map, survey_joints
 
@@ -337,7 +338,9 @@ def test_the_tare_map_tares_untared_vision_where_it_covers_the_joints() -> None:
     v = vision_measurement(_untared(f_true + b_at, at), 1.0, tare_map=tmap)
     assert v.tare == "map" and v.tared
     assert np.allclose(v.force, f_true, atol=0.01)
-    assert np.all(np.sqrt(np.diag(v.covariance)) < 0.02)  # the map's band, not the estimate's 0.1 N
+    # the map's band and 3 % of the force (what grows with the load), not the estimate's 0.1 N
+    sd = np.sqrt(np.diag(v.covariance))
+    assert np.all(sd < 0.04) and np.all(sd >= FusionOptions().vision_map_scale_sd * 0.9)
     ff = ForceFusion()
     t = 0.0
     for k in range(200):
@@ -346,6 +349,6 @@ def test_the_tare_map_tares_untared_vision_where_it_covers_the_joints() -> None:
         if k % 20 == 0:
             assert ff.add_vision(vision_measurement(_untared(f_true + b_at, at), t, tare_map=tmap))
     est = ff.estimate()
-    assert np.allclose(est.force, f_true, atol=0.01) and np.all(est.std < 0.02)
+    assert np.allclose(est.force, f_true, atol=0.01) and np.all(est.std < 0.04)
     far = vision_measurement(_untared(f_true + b_at, np.radians([80.0, 80.0, 80.0])), 1.0, tare_map=tmap)
     assert far.tare == "none" and not far.tared and np.allclose(far.force, f_true + b_at)
