@@ -117,6 +117,14 @@ def _force(request: EstimateRequest, report, cancelled, session, context) -> Est
                 list(request.cameras), request.config, ref.estimate, method=request.method, z_only=opts.z_only,
                 options=request.estimator_options())
         est = tracker.update(request.images, progress=report, should_stop=cancelled)
+    elif opts.track and ref is None and not opts.free_joints:
+        # untared frame by frame at the present joints (a master moving the robot): each from the last
+        tracker = session.get("untared_tracker")
+        if tracker is None or tracker.config is not request.config or tracker.z_only != opts.z_only:
+            tracker = session["untared_tracker"] = estimation.UntaredForceTracker(
+                list(request.cameras), request.config, method=request.method, z_only=opts.z_only,
+                options=request.estimator_options())
+        est = tracker.update(request.images, q, progress=report, should_stop=cancelled)
     else:
         est = estimation.estimate_force(
             request.images, request.cameras, request.config, q, method=request.method, z_only=opts.z_only,

@@ -15,6 +15,7 @@ from .results import Cancelled as Cancelled
 from .results import ForceEstimate as ForceEstimate
 from .results import JointEstimate as JointEstimate
 from .api import ForceTracker as ForceTracker
+from .api import UntaredForceTracker as UntaredForceTracker
 from .uncertainty import ModelUncertainty as ModelUncertainty
 from .uncertainty import uncertainty_from_dict as uncertainty_from_dict
 from .uncertainty import uncertainty_to_dict as uncertainty_to_dict

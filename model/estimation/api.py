@@ -178,6 +178,7 @@ def estimate_force(
     options: Any = None,
     progress: Callable[[str, float], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    start: ForceEstimate | None = None,
 ) -> ForceEstimate:
     """External force [N] on the platform at joints ``q`` [rad] from one image per camera.
 
@@ -186,6 +187,8 @@ def estimate_force(
     measured relative to that unloaded shape, which cancels the model's static mismatch.
     ``z_only``: estimate fz alone (the paper). ``free_joints``: estimate the joints too.
     An unreliable ``reference`` makes the force unreliable too (its reasons are given).
+    ``start``: an untared estimate of an earlier frame to start from (:class:`UntaredForceTracker`;
+    no coarse stage then).
     """
     m = _method(method)
     config = estimation_config(config)
@@ -195,13 +198,68 @@ def estimate_force(
     if free_joints and not m.estimates_joints_with_force:
         raise InvalidRequest(f"free_joints: the {method} method does not estimate joints and force together")
     # a tared geometric fit needs no coarse stage (nor its reverse check)
-    obs = _observation(images, cameras, coarse=not (method == "geom-lm" and reference is not None))
+    warm = start is not None and reference is None and not free_joints
+    obs = _observation(images, cameras, coarse=not (method == "geom-lm" and (reference is not None or warm)))
     est = m.force(obs, config, q, z_only=z_only, reference=reference, free_joints=free_joints, options=options,
-                  progress=progress, should_stop=should_stop)
+                  progress=progress, should_stop=should_stop, start=start if warm else None)
     if reference is not None and not reference.reliable:  # a tare on an unreliable reference is no better
         reasons = tuple(est.reasons) + (f"the unloaded reference is unreliable ({reference.message})",)
         est = replace(est, reliable=False, reasons=reasons, message="; ".join(reasons))
     return est
+
+
+class UntaredForceTracker:
+    """Untared forces frame by frame at the joints each frame gives (a master moving the robot;
+    the tare map then tares them, :mod:`.tare_map`). Each frame starts from the last reliable
+    estimate (its equilibrium and force, no coarse stage); the check that the joints given are
+    those of the images (a second fit, half an estimate's cost) is made on the first frame, every
+    ``check_every`` frames, and whenever the joints moved more than ``recheck_deg`` since the last
+    check. An unreliable frame (or one that raises) restarts from nothing. geom-lm only (another method: every frame
+    in full)."""
+
+    def __init__(self, cameras: Sequence[Camera], config: RobotConfig, *, method: str = DEFAULT_METHOD,
+                 z_only: bool = False, options=None, check_every: int = 5, recheck_deg: float = 0.5) -> None:
+        _method(method)
+        self.cameras = list(cameras)
+        self.config = config
+        self.method = method
+        self.z_only = bool(z_only)
+        self.options = options
+        self.check_every = max(1, int(check_every))
+        self.recheck = math.radians(float(recheck_deg))
+        self.last: ForceEstimate | None = None
+        self._checked_q: np.ndarray | None = None
+        self._since_check = 0
+        self.warm_frames = 0
+        """Frames estimated from the last estimate without the joints' check."""
+
+    def update(self, images, q, *, progress=None, should_stop=None) -> ForceEstimate:
+        """The untared force of one frame set at joints ``q`` [rad]."""
+        q = np.asarray(q, dtype=float).reshape(3)
+        geom = self.method == "geom-lm"
+        warm = geom and self.last is not None and self._checked_q is not None
+        check = not (warm and self._since_check < self.check_every - 1
+                     and float(np.max(np.abs(q - self._checked_q))) <= self.recheck)
+        options = self.options
+        if geom and not check:
+            options = replace(options or GeomOptions(), check_joint_shift=False)
+        try:
+            est = estimate_force(images, self.cameras, self.config, q, method=self.method, z_only=self.z_only,
+                                 options=options, progress=progress, should_stop=should_stop,
+                                 start=self.last if warm else None)
+        except Exception:  # bad images, a stop: the next frame starts afresh
+            self.last, self._checked_q, self._since_check = None, None, 0
+            raise
+        if not est.reliable:
+            self.last, self._checked_q, self._since_check = None, None, 0
+            return est
+        self.last = est
+        if check:
+            self._checked_q, self._since_check = q.copy(), 0
+        else:
+            self._since_check += 1
+            self.warm_frames += 1
+        return est
 
 
 class JointTracker:

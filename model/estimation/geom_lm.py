@@ -78,6 +78,9 @@ class GeomOptions:
     max_joint_shift_deg: float = 1.5
     """Absolute force at given joints: flagged when freeing the joints moves one by more
     than this [deg] (the joints given are not those of the images)."""
+    check_joint_shift: bool = True
+    """Absolute force: make that check (a second fit, about half an estimate's cost); a tracker
+    of untared forces makes it on its first frame and then every few, or when the joints move."""
     max_foreign_area: float = 1.0
     """Absolute fits: bright area near the rods (beyond the first ``foreign_skip`` of their
     length, where servos, horns or a base plate the model does not draw may shine) that the
@@ -406,18 +409,26 @@ def _model_gain(config: RobotConfig, obs: Observation, fit: geo.FitResult, huber
 
 def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *, z_only: bool,
                         reference: JointEstimate | None, free_joints: bool, options, progress,
-                        should_stop) -> ForceEstimate:
-    """geom-lm force at joints ``q`` (validated by the front end)."""
+                        should_stop, start: ForceEstimate | None = None) -> ForceEstimate:
+    """geom-lm force at joints ``q`` (validated by the front end); ``start``: an untared
+    estimate of a frame before, its equilibrium and force the fit's starting point."""
     t0 = time.perf_counter()
     method = "geom-lm"
     opts = options or GeomOptions()
     free = (5,) if z_only else (3, 4, 5)
     if free_joints:
         free = (0, 1, 2) + free
-    initial = reference.equilibrium if reference is not None and reference.equilibrium is not None else solve(config, q)
+    f0 = np.zeros(3)
+    if reference is not None and reference.equilibrium is not None:
+        initial = reference.equilibrium
+    elif reference is None and start is not None and start.equilibrium is not None and start.equilibrium.converged:
+        initial = start.equilibrium  # a warm start: the solver moves it to q and the force
+        f0 = np.where(np.isin([3, 4, 5], free), np.asarray(start.force, dtype=float), 0.0)
+    else:
+        initial = solve(config, q)
     if not initial.converged:
         raise InvalidRequest(f"q: the model has no equilibrium there ({initial.message})")
-    params = geo.Parameters(free, np.concatenate([q, np.zeros(3)]))
+    params = geo.Parameters(free, np.concatenate([q, f0]))
     sampling = geo.FORCE_SAMPLING
     hw = 0.5 * config.rod_diameter * obs.views[0].camera.fx / float(
         np.median(obs.views[0].camera.depth(np.asarray(initial.rod_points).reshape(-1, 3))))
@@ -448,7 +459,7 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
             if moved > MOVED_SHIFT_PX:
                 reasons.insert(0, f"camera {view.camera.name!r} moved since the unloaded reference (its image by "
                                   f"{moved:.1f} px): set the reference again, and register the camera")
-    if ref is None and not free_joints and fit.eq is not None:  # (also when other checks failed: the likely cause)
+    if ref is None and not free_joints and fit.eq is not None and opts.check_joint_shift:  # (also when other checks failed)
         shift = _joint_shift(fit, obs, config, params, opts, sampling, window, should_stop)
         details["joint_shift_deg"] = None if shift is None else shift.tolist()
         if shift is not None and np.max(np.abs(shift)) > opts.max_joint_shift_deg:

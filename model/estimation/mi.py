@@ -160,8 +160,10 @@ def _force_fit(obs, config, q, z_only, opts, should_stop, initial=None, progress
 
 
 def estimate_force_mi(obs: Observation, config: RobotConfig, q: np.ndarray, *, z_only: bool, reference=None,
-                      free_joints: bool = False, options=None, progress=None, should_stop=None) -> ForceEstimate:
-    """mi-nm force at joints ``q`` (``free_joints`` is refused by the front end)."""
+                      free_joints: bool = False, options=None, progress=None, should_stop=None,
+                      start=None) -> ForceEstimate:
+    """mi-nm force at joints ``q`` (``free_joints`` is refused by the front end; ``start`` is
+    not used: its search starts from its own grid)."""
     opts = options if isinstance(options, MIOptions) else MIOptions()
     t0 = time.perf_counter()
     init = reference.equilibrium if reference is not None else None
