@@ -212,9 +212,10 @@ class UntaredForceTracker:
     """Untared forces frame by frame at the joints each frame gives (a master moving the robot;
     the tare map then tares them, :mod:`.tare_map`). Each frame starts from the last reliable
     estimate (its equilibrium and force, no coarse stage); the check that the joints given are
-    those of the images (a second fit, half an estimate's cost) is made on the first frame, every
-    ``check_every`` frames, and whenever the joints moved more than ``recheck_deg`` since the last
-    check. An unreliable frame (or one that raises) restarts from nothing. geom-lm only (another method: every frame
+    those of the images (a second fit, half an estimate's cost) and the model's gain (its
+    uncertainty's part of the covariance) are made on the first frame, every ``check_every``
+    frames, and whenever the joints moved more than ``recheck_deg`` since the last check; the
+    frames between take the gain of the frame before. An unreliable frame (or one that raises) restarts from nothing. geom-lm only (another method: every frame
     in full)."""
 
     def __init__(self, cameras: Sequence[Camera], config: RobotConfig, *, method: str = DEFAULT_METHOD,
@@ -241,8 +242,8 @@ class UntaredForceTracker:
         check = not (warm and self._since_check < self.check_every - 1
                      and float(np.max(np.abs(q - self._checked_q))) <= self.recheck)
         options = self.options
-        if geom and not check:
-            options = replace(options or GeomOptions(), check_joint_shift=False)
+        if geom and not check:  # nor the model's gain: the last frame's, at nearly the same joints
+            options = replace(options or GeomOptions(), check_joint_shift=False, reuse_start_gain=True)
         try:
             est = estimate_force(images, self.cameras, self.config, q, method=self.method, z_only=self.z_only,
                                  options=options, progress=progress, should_stop=should_stop,

@@ -81,6 +81,10 @@ class GeomOptions:
     check_joint_shift: bool = True
     """Absolute force: make that check (a second fit, about half an estimate's cost); a tracker
     of untared forces makes it on its first frame and then every few, or when the joints move."""
+    reuse_start_gain: bool = False
+    """Absolute force from a ``start``: take the model's gain (the model uncertainty's part of the
+    covariance, a fifth of a tracked frame's cost) from that estimate instead of anew; the
+    untared tracker does on the frames it does not check."""
     max_foreign_area: float = 1.0
     """Absolute fits: bright area near the rods (beyond the first ``foreign_skip`` of their
     length, where servos, horns or a base plate the model does not draw may shine) that the
@@ -478,7 +482,12 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
         shifts = None if T is None else [np.einsum("rmijp,j->rmip", t, f_fit) for t in T]
     gain = None
     photometric = ref is not None and opts.photometric and fit.eq is not None
-    if u is not None and (ref is None or shifts is not None) and not photometric:
+    reused = (ref is None and start is not None and opts.reuse_start_gain and u is not None
+              and isinstance(start.details, dict) and start.details.get("model_gain") is not None
+              and np.shape(start.details["model_gain"]) == (3, n_p))
+    if reused:  # the last frame's, at nearly the same joints and force
+        gain = np.asarray(start.details["model_gain"], dtype=float)[[i - 3 for i in free]]
+    elif u is not None and (ref is None or shifts is not None) and not photometric:
         gain = _model_gain(config, obs, fit, opts.tare_huber_px if ref is not None else opts.huber_px,
                            n_p + (3 if ref is not None else 0), sampling, shifts=shifts)
     if photometric:

@@ -1,6 +1,6 @@
-"""UntaredForceTracker: untared forces frame by frame, each from the last, the joints' check
-every few frames or when the joints move; the same estimates as a full one within the frames'
-own scatter, at a fraction of the cost."""
+"""UntaredForceTracker: untared forces frame by frame, each from the last, the joints' check and
+the model's gain every few frames or when the joints move; the same estimates and bands as a
+full one within the frames' own scatter, at a fraction of the cost."""
 
 from __future__ import annotations
 
@@ -32,6 +32,8 @@ def test_tracked_untared_forces_are_the_full_estimates_within_their_scatter(fram
         a = tr.update(images, q)
         b = estimate_force(images, cams, DEFAULT_CONFIG, q)
         assert a.reliable and b.reliable
+        # the frames between checks take the model's gain of the frame before: the same band to 5 %
+        assert np.allclose(np.sqrt(np.diag(a.covariance)), np.sqrt(np.diag(b.covariance)), rtol=0.05)
         tracked.append(a.force)
         full.append(b.force)
         checked.append(a.details.get("joint_shift_deg") is not None)
