@@ -504,7 +504,8 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
             if not converged:
                 reasons.append(f"the photometric refinement did not settle in {ph.iterations} iterations")
             details["geometric_force"] = params.full(fit.x)[3:].tolist()
-            details["photometric"] = {"n_pixels": ph.n_pixels, "rms_dn": ph.rms_dn, "iterations": ph.iterations}
+            details["photometric"] = {"n_pixels": ph.n_pixels, "rms_dn": ph.rms_dn, "iterations": ph.iterations,
+                                      "camera_split": ph.camera_split}
             x, cov, n_solves = ph.x, ph.covariance, n_solves + ph.n_solves
             gain = _at_force(ph.model_gain, params.full(ph.x)[3:])
             details["unit_model_gain"] = ph.model_gain  # per newton: a tracker's next frames reuse it
@@ -519,6 +520,9 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
         cov_model = unc.propagate(gain, u)
         if fit.covariance_noise is not None:
             cov = fit.covariance_noise  # (as for the joints: the misfit is in the model's part)
+
+    if photometric and ph is not None:
+        cov = cov + cameras_misfit(ph, v[3:], free, z_only=z_only, floor=cov_model is not None)
 
     def embed(c):
         out = np.zeros((6, 6))
@@ -598,7 +602,8 @@ def track_tared_force(obs: Observation, config: RobotConfig, reference: JointEst
     v = params.full(ph.x)
     cov6 = np.zeros((6, 6))
     idx = np.array(free)
-    cov6[np.ix_(idx, idx)] = ph.covariance
+    cov6[np.ix_(idx, idx)] = ph.covariance + cameras_misfit(ph, v[3:], free, z_only=z_only,
+                                                            floor=ph.model_gain is not None)
     noise, model, gain = cov6[3:, 3:].copy(), None, None
     if ph.model_gain is not None:  # the model's part, as the full estimate has it
         gain, c = _tared_model_covariance(_at_force(ph.model_gain, v[3:]), reference, u, v[3:], idx, z_only=z_only)
@@ -614,10 +619,33 @@ def track_tared_force(obs: Observation, config: RobotConfig, reference: JointEst
         method="geom-lm", n_solves=ph.n_solves, time_s=time.perf_counter() - t0, q=v[:3], tared=True,
         rms_px=last.rms_px, equilibrium=ph.eq,
         details={"tracking": "photometric", "coverage": last.details.get("coverage"),
-                 "photometric": {"n_pixels": ph.n_pixels, "rms_dn": ph.rms_dn, "iterations": ph.iterations},
+                 "photometric": {"n_pixels": ph.n_pixels, "rms_dn": ph.rms_dn, "iterations": ph.iterations,
+                                 "camera_split": ph.camera_split},
                  "covariance_6": None, "covariance_noise": noise, "covariance_model": model, "model_gain": gain,
                  "unit_model_gain": ph.model_gain},
     )
+
+
+def cameras_misfit(ph, force: np.ndarray, free, *, z_only: bool, floor: bool) -> np.ndarray:
+    """What the two cameras' disagreement adds to a photometric estimate's covariance
+    (n_free, n_free): the pixel part's excess over the pixel model, ``(scale - 1) C_pix``
+    (:func:`.photometric.camera_split`), beyond the floor for what no parameter explains
+    (:func:`.uncertainty.tared_force_bias`, in the model's part when ``floor``). The floor
+    and the excess describe one misfit (the warp of the reference is not quite the loaded
+    image), the floor as measured on the exact-model twin, the excess as this estimate's
+    cameras show it: the larger counts, not the sum (the difference's positive part)."""
+    n = len(free)
+    split = ph.camera_split
+    if split is None or split["scale"] <= 1.0:
+        return np.zeros((n, n))
+    excess = (split["scale"] - 1.0) * np.asarray(ph.covariance, float)
+    if floor:
+        free = np.asarray(free)
+        k = np.flatnonzero(free >= 3)
+        f_idx = free[k] - 3
+        excess[np.ix_(k, k)] -= unc.tared_force_bias(force, z_only=z_only)[np.ix_(f_idx, f_idx)]
+    lam, V = np.linalg.eigh(0.5 * (excess + excess.T))
+    return (V * np.maximum(lam, 0.0)) @ V.T
 
 
 def _unit_shifts(T: list[np.ndarray] | None) -> list[np.ndarray] | None:

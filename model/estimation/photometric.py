@@ -79,7 +79,7 @@ SETTLED_N = 2e-4
 class PhotometricResult:
     x: np.ndarray  # the free parameters
     force: np.ndarray  # (3,) [N]
-    covariance: np.ndarray  # (n_free, n_free)
+    covariance: np.ndarray  # (n_free, n_free): the pixel model's (the cameras' disagreement: ``camera_split``)
     n_pixels: int
     rms_dn: float
     iterations: int
@@ -91,6 +91,8 @@ class PhotometricResult:
     minus model), from the ``shifts`` given (:func:`model.estimation.uncertainty.model_gain`)."""
     light_map: dict | None = None
     """Per camera index, the light map's six numbers (gain on 1, x, y; offset on 1, x, y)."""
+    camera_split: dict | None = None
+    """The cameras held against each other (:func:`camera_split`): None with one camera."""
 
 
 @dataclass(eq=False)
@@ -224,7 +226,7 @@ def refine_force(
         if mv is None:
             return None
         last = mv.eq
-        es, Js = [], []
+        es, Js, cams = [], [], []
         for ci, band in enumerate(bands):
             if band is None:
                 continue
@@ -245,14 +247,20 @@ def refine_force(
                            band.origin, observed[ci], e, Jc)
             es.append(e)
             Js.append(Jc)
+            cams.append(ci)
         dD_fixed = True
         e = np.concatenate(es)
         J = np.concatenate(Js)
         sub = e[:: max(1, e.size // 5000)]
         sigma = 1.4826 * float(np.median(np.abs(sub - np.median(sub)))) + 1e-9
         w = np.minimum(1.0, huber_sigmas * sigma / np.maximum(np.abs(e), 1e-12))
-        H = (J * w[:, None]).T @ J
-        g_ = (J * w[:, None]).T @ e
+        # the normal equations per camera, summed: the split below holds the cameras' shares apart
+        normal = []
+        for Jc, ec, wc in zip(Js, es, np.split(w, np.cumsum([ec.size for ec in es])[:-1])):
+            Jw = Jc * wc[:, None]
+            normal.append((Jw.T @ Jc, Jw.T @ ec))
+        H = sum(h for h, _ in normal)
+        g_ = sum(g for _, g in normal)
         rms = float(np.sqrt(np.mean(e**2)))
         s2 = float(np.sum(w * e**2) / max(e.size - x.size, 1))
         try:
@@ -271,6 +279,7 @@ def refine_force(
         if it >= 1 and np.all(np.abs(step) < np.maximum(0.05 * np.sqrt(np.diag(cov)), 0.25 * SETTLED_N)):
             converged = True
             break
+    split = camera_split(normal, s2, cams)
     gain = None
     if shifts is not None:
         # The residuals move by grad I_ref(x - u) . du per parameter, du interpolated along each
@@ -305,7 +314,44 @@ def refine_force(
         gain = Hinv @ B
     return PhotometricResult(x=x, force=params.full(x)[3:], covariance=cov, n_pixels=int(e.size), rms_dn=rms,
                              iterations=it, converged=converged, n_solves=n_solves, eq=last, model_gain=gain,
-                             light_map={ci: m.tolist() for ci, m in light_maps.items()})
+                             light_map={ci: m.tolist() for ci, m in light_maps.items()},
+                             camera_split=split)
+
+
+def camera_split(normal: list[tuple[np.ndarray, np.ndarray]], s2: float, cameras: list[int]) -> dict | None:
+    """The estimate's two cameras held against each other, from the last Gauss-Newton iterate.
+
+    ``normal``: per camera its share ``(H_c, g_c)`` of the normal equations. Each camera's own
+    linearised estimate is ``x - H_c^-1 g_c``; under the pixel model their difference ``d``
+    has covariance ``s2 (H_1^-1 + H_2^-1)``, so ``chi2 = d^T cov^-1 d`` follows a chi-square
+    with n degrees of freedom when the pixels' errors are independent. Misfits correlated along
+    a rod (the light's curvature, compression, a shading the reference does not share) move a
+    view's estimate more than the pixel model allows; ``chi2`` says so where the residual RMS
+    cannot. ``offsets`` are per camera, in the free parameters' units.
+
+    ``scale`` = max(1, chi2 / n): the Particle Data Group's scale factor for measurements
+    that disagree (Review of Particle Physics, "Introduction: averaging procedures"), the two
+    cameras being the measurements; the pixel covariance times it is what the cameras
+    evidence (:func:`model.estimation.geom_lm.cameras_misfit` adds it to the estimate's)."""
+    if len(normal) != 2:
+        return None
+    offsets, covs = [], []
+    for H, g in normal:
+        try:
+            Hi = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            return None
+        offsets.append(-Hi @ g)
+        covs.append(s2 * Hi)
+    d = offsets[0] - offsets[1]
+    C = covs[0] + covs[1]
+    try:
+        chi2 = float(d @ np.linalg.solve(C, d))
+    except np.linalg.LinAlgError:
+        return None
+    return {"cameras": list(cameras), "offsets": [o.tolist() for o in offsets], "difference": d.tolist(),
+            "difference_sd": np.sqrt(np.diag(C)).tolist(), "chi2": chi2, "dof": int(d.size),
+            "scale": max(1.0, chi2 / d.size)}
 
 
 LIGHT_SAMPLE = 6000
