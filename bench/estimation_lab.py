@@ -23,7 +23,8 @@ Per lab ``SCENES_PER_LAB`` scenes, each at joints drawn over the whole box and a
 A joints estimate is right when every joint is within ``RIGHT_JOINT_DEG`` (0.5 deg), a force
 when every component is within ``RIGHT_FORCE_N`` (10 mN). Reported per condition and camera
 kind: recovered share, mean / max error, reliable share of the right and of the wrong ones,
-flagged share of the knocked ones, median time.
+the share of force components within their stated 95 % bands, flagged share of the knocked
+ones, median time.
 """
 
 from __future__ import annotations
@@ -131,6 +132,7 @@ def run_lab(lab: int, *, seed0: int, scenes: int, log) -> list[dict[str, Any]]:
                 "force_error_n": (fe.force - f).tolist(), "force_reliable": bool(fe.reliable), "force_time_s": tf,
                 "force_sd_n": None if fe.std is None else np.asarray(fe.std).tolist(),
                 "force_reasons": list(fe.reasons),
+                "force_camera_split": (fe.details.get("photometric") or {}).get("camera_split"),
             }
             if cond == "lab":
                 reference = j
@@ -184,12 +186,16 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             fr = np.array([r[cond]["force_reliable"] for r in group])
             jright = je.max(axis=1) <= RIGHT_JOINT_DEG
             fright = fe.max(axis=1) <= RIGHT_FORCE_N
+            sd = np.array([r[cond]["force_sd_n"] or [np.nan] * 3 for r in group], float)
+            within = fe <= 1.96 * sd  # the stated 95 % bands, per component
             g[cond] = {
                 "joints": {"recovered_share": float(jright.mean()), "mean_deg": float(je.mean()),
                            "max_deg": float(je.max()), **_shares(jright, jr),
                            "time": summary([r[cond]["joints_time_s"] for r in group])},
                 "force": {"mean_component_n": float(fe.mean()), "mean_fz_n": float(fe[:, 2].mean()),
                           "max_component_n": float(fe.max()), **_shares(fright, fr),
+                          "band95_share": float(within.mean()), "band95_share_fz": float(within[:, 2].mean()),
+                          "median_sd_n": np.nanmedian(sd, axis=0).tolist(),
                           "time": summary([r[cond]["force_time_s"] for r in group])},
             }
         kn = [r["knocked"] for r in group]
@@ -206,7 +212,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def table(s: dict[str, Any]) -> str:
     lines = ["lab scenes (the clean twin beside): joints from no prior, tared 3-D force with the light changed",
              f"{'':10} {'cond':6} {'n':>3} {'J mean':>8} {'J max':>7} {'rel|right':>9} {'rel|wrong':>9} "
-             f"{'F mean':>8} {'fz mean':>8} {'F max':>7} {'rel|right':>9} {'rel|wrong':>9} {'knock J/F':>10}"]
+             f"{'F mean':>8} {'fz mean':>8} {'F max':>7} {'rel|right':>9} {'rel|wrong':>9} {'band95':>6} {'knock J/F':>10}"]
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     for name, g in s.items():
         if not isinstance(g, dict):
@@ -219,7 +225,7 @@ def table(s: dict[str, Any]) -> str:
                          f"{fmt(j['reliable_share_of_right']):>9} {fmt(j['reliable_share_of_wrong']):>9} "
                          f"{1000 * f['mean_component_n']:7.2f}m {1000 * f['mean_fz_n']:7.2f}m "
                          f"{1000 * f['max_component_n']:6.1f}m {fmt(f['reliable_share_of_right']):>9} "
-                         f"{fmt(f['reliable_share_of_wrong']):>9} {kn:>10}")
+                         f"{fmt(f['reliable_share_of_wrong']):>9} {f['band95_share']:6.2f} {kn:>10}")
     return "\n".join(lines)
 
 
