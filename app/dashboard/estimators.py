@@ -4,7 +4,8 @@ The joints of a single estimate start from a hint (the present joints or the run
 ``q_rad``); a tracking run keeps a :class:`model.estimation.JointTracker` in its session.
 A force estimate is tared on the unloaded reference (at its joints) unless the run asks
 for an absolute one, which is then marked unreliable: it carries the model's whole static
-mismatch. Only the runs thread calls this module.
+mismatch. A force tracking run's trackers work in a child process when the session says so
+(:data:`FIT_PROCESS_KEY`, :mod:`.fit_process`). Only the runs thread calls this module.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from model import RobotConfig
 from model import estimation
 from model.imaging.camera import Camera
 
+from .fit_process import ForceTrackerProcess
 from .parts import Reference
 
 
@@ -63,6 +65,21 @@ class EstimateOutcome:
     force: np.ndarray | None
     model_estimate: Any
     """The estimator's own result (a joints estimate can become the reference)."""
+
+
+FIT_PROCESS_KEY = "fit_process"
+"""A run's session key: True puts force tracking's fits in a child process (:mod:`.fit_process`)."""
+
+
+def _close(tracker: Any) -> None:
+    if isinstance(tracker, ForceTrackerProcess):
+        tracker.close()
+
+
+def close_session(session: dict[str, Any]) -> None:
+    """End what a run's session holds (a fit process); the run is over."""
+    for value in session.values():
+        _close(value)
 
 
 def methods(kind: str) -> tuple[str, ...]:
@@ -109,21 +126,27 @@ def _force(request: EstimateRequest, report, cancelled, session, context) -> Est
     opts = request.options
     ref = request.reference if opts.tare else None
     q = request.q_hint if ref is None else np.asarray(ref.q, dtype=float)
+    in_process = bool(session.get(FIT_PROCESS_KEY))
     if opts.track and ref is not None and not opts.free_joints:
         # frame by frame from the last estimate (about half the cost of a full one)
         tracker = session.get("force_tracker")
         if tracker is None or tracker.reference is not ref.estimate or tracker.config is not request.config:
-            tracker = session["force_tracker"] = estimation.ForceTracker(
-                list(request.cameras), request.config, ref.estimate, method=request.method, z_only=opts.z_only,
-                options=request.estimator_options())
+            _close(tracker)
+            kwargs = dict(method=request.method, z_only=opts.z_only, options=request.estimator_options())
+            tracker = session["force_tracker"] = (
+                ForceTrackerProcess("tared", request.cameras, request.config, reference=ref.estimate, **kwargs)
+                if in_process else estimation.ForceTracker(list(request.cameras), request.config, ref.estimate,
+                                                           **kwargs))
         est = tracker.update(request.images, progress=report, should_stop=cancelled)
     elif opts.track and ref is None and not opts.free_joints:
         # untared frame by frame at the present joints (a master moving the robot): each from the last
         tracker = session.get("untared_tracker")
         if tracker is None or tracker.config is not request.config or tracker.z_only != opts.z_only:
-            tracker = session["untared_tracker"] = estimation.UntaredForceTracker(
-                list(request.cameras), request.config, method=request.method, z_only=opts.z_only,
-                options=request.estimator_options())
+            _close(tracker)
+            kwargs = dict(method=request.method, z_only=opts.z_only, options=request.estimator_options())
+            tracker = session["untared_tracker"] = (
+                ForceTrackerProcess("untared", request.cameras, request.config, **kwargs) if in_process
+                else estimation.UntaredForceTracker(list(request.cameras), request.config, **kwargs))
         est = tracker.update(request.images, q, progress=report, should_stop=cancelled)
     else:
         est = estimation.estimate_force(

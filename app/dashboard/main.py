@@ -94,7 +94,7 @@ def create_app(settings: Settings, *, setup: Setup | None = None) -> FastAPI:
                                   preview_width=settings.preview_width)
         hub.set_cameras_unavailable(previews.unavailable)
         runs = RunService(hub, store, previews, motion=motion, force=force_stream,
-                          estimators_unavailable=built.estimators_unavailable)
+                          estimators_unavailable=built.estimators_unavailable, fit_process=settings.fit_process)
         hub.publish(runs.initial_part())
         recorder = RecorderService(hub, settings.recordings_dir, motion=motion, previews=previews, force=force_stream,
                                    truth=built.truth, live=_live_sink(settings), replay=built.replay is not None)

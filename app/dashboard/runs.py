@@ -74,12 +74,15 @@ class RunService:
     def __init__(self, hub: Hub, store: RunStore, previews: PreviewService, *,
                  motion: MotionService | None = None, force: ForceStream | None = None,
                  estimators_unavailable: str | None = None, estimate=estimators.estimate,
-                 warm_up: bool = True) -> None:
+                 warm_up: bool = True, fit_process: bool = False) -> None:
         """``estimate``: the estimator call (:func:`app.dashboard.estimators.estimate`; tests pass a fake);
         ``motion``: the motion service positioning runs move the robot with; ``warm_up``: build the
         estimators' caches ahead (the global stage's table at start, a new reference's tare; a
-        fake estimator has none)."""
+        fake estimator has none); ``fit_process``: force tracking runs fit in a child process
+        (:mod:`app.dashboard.fit_process`: out of the interpreter lock the control loop and a
+        teleoperation master share)."""
         self.hub = hub
+        self._fit_process = bool(fit_process)
         self.motion = motion
         self.force = force
         self._estimator = estimate
@@ -293,7 +296,7 @@ class RunService:
         opts = job.run.options
         track = opts.track
         duration = opts.duration_s or (TRACK_DEFAULT_S if track else 0.0)
-        session: dict = {}
+        session: dict = {estimators.FIT_PROCESS_KEY: self._fit_process}
         stamps: deque = deque(maxlen=10)
         last_store = 0.0
         pending: cf.Future | None = None
@@ -345,6 +348,7 @@ class RunService:
         finally:
             if pending is not None:
                 pending.cancel()
+            estimators.close_session(session)
 
     def _position(self, job: _Job, timings: dict, started: float) -> None:
         """Vision-corrected positioning (:func:`model.estimation.position_with_feedback`): each move

@@ -95,6 +95,9 @@ class Settings:
     """Width of the live camera previews [px]."""
     preview_process: bool = True
     """Render the simulated cameras' previews in a child process of lower priority."""
+    fit_process: bool = True
+    """Fit force tracking runs in a child process (:mod:`app.dashboard.fit_process`), out of
+    the interpreter lock that the control loop and a teleoperation master share."""
     max_joint_speed: float = math.radians(60.0)
     """Setpoint speed towards a goal [rad/s]."""
     stream_joint_speed: float = math.radians(80.0)

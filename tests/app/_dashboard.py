@@ -31,7 +31,7 @@ SIM_FORCE = (0.0, 0.0, -0.3)
 
 def make_settings(tmp: Path, **changes: Any) -> Settings:
     values: dict[str, Any] = {"data_dir": tmp, "enable_scene": False, "sim_force": SIM_FORCE, "camera_rate_hz": 4.0,
-                              "preview_process": False}
+                              "preview_process": False, "fit_process": False}
     values.update(changes)
     return Settings(**values)
 

@@ -1,0 +1,143 @@
+"""A force tracking run's fits in a process of their own.
+
+Why a process: the fit shares the server's interpreter lock with the teleoperation socket (a
+master's samples at up to 1 kHz) and the 100 Hz control loop. Beside an engaged master, the
+untared tracker's frames took 2 to 2.5 times as long in the server's run thread (2.0 to 2.3
+estimates/s instead of 4.1 to 4.9), with two thirds of a core idle. The same frames in another
+process slowed by a sixth (5.4 to 4.9/s). So the lock, not the cores, was the limit
+(docs/teleop.md, "Vision beside a master"). Joint tracking stays in the run thread: beside a
+recording or the browser it is the cores that are short, and a process did no better there
+(docs/recording.md).
+
+:class:`ForceTrackerProcess` wraps :class:`model.estimation.ForceTracker` (tared) or
+:class:`model.estimation.UntaredForceTracker` in a child process that lives as long as its run.
+Its ``update`` has the trackers' signature. The frames go to the child and the estimate comes
+back by pickle (10 MB of images, about 10 ms). A cancelled run kills the child, which is
+mid-frame and cannot be asked. A child that dies fails the run with its exit code.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from model import estimation
+
+POLL_S = 0.02
+"""How often a waiting update looks at the run's cancel flag [s]."""
+START_TIMEOUT_S = 60.0
+"""How long the child may take to import the estimators and build its tracker [s]."""
+
+
+def _serve(conn, kind: str, args: tuple, kwargs: dict) -> None:  # pragma: no cover - runs in the child
+    """The child: build the tracker, then answer ``("update", images, q)`` until ``("close",)``."""
+    try:
+        cls = estimation.ForceTracker if kind == "tared" else estimation.UntaredForceTracker
+        tracker = cls(*args, **kwargs)
+    except Exception as exc:  # noqa: BLE001 - said to the parent
+        conn.send(("error", _picklable(exc)))
+        return
+    conn.send(("ready", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            return
+        if msg[0] == "close":
+            return
+        _, images, q = msg
+        try:
+            est = tracker.update(images) if kind == "tared" else tracker.update(images, q)
+            conn.send(("ok", est))
+        except Exception as exc:  # noqa: BLE001 - said to the parent, which raises it
+            conn.send(("error", _picklable(exc)))
+
+
+def _picklable(exc: Exception) -> Exception:
+    import pickle
+
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:  # noqa: BLE001
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
+
+
+class ForceTrackerProcess:
+    """A force tracker in a child process (module docstring): ``kind`` "tared" (with
+    ``reference``) or "untared"; ``config`` and ``z_only`` as the tracker's, for the callers'
+    checks; ``reference`` is the caller's own object (identity checks work as with a tracker)."""
+
+    def __init__(self, kind: str, cameras: Sequence[Any], config: Any, *, method: str, z_only: bool,
+                 options: Any = None, reference: Any = None) -> None:
+        if kind not in ("tared", "untared"):
+            raise ValueError(f"kind: 'tared' or 'untared', not {kind!r}")
+        if kind == "tared" and reference is None:
+            raise ValueError("a tared tracker needs its reference")
+        self.kind = kind
+        self.config = config
+        self.z_only = bool(z_only)
+        self.reference = reference
+        args: tuple = (list(cameras), config) + ((reference,) if kind == "tared" else ())
+        kwargs = {"method": method, "z_only": bool(z_only), "options": options}
+        ctx = mp.get_context("spawn")  # a fork would copy the server's threads' locks
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, kind, args, kwargs), daemon=True,
+                                 name=f"trirod-fit-{kind}")
+        self._proc.start()
+        child.close()
+        self._started = False
+
+    def _wait(self, should_stop: Callable[[], bool] | None, timeout: float | None = None) -> tuple[str, Any]:
+        waited = 0.0
+        while not self._conn.poll(POLL_S):
+            waited += POLL_S
+            if should_stop is not None and should_stop():
+                self.close(kill=True)
+                raise estimation.Cancelled("force estimation stopped on request")
+            if not self._proc.is_alive() and not self._conn.poll(0):
+                raise RuntimeError(f"the force fit's process ended (exit code {self._proc.exitcode})")
+            if timeout is not None and waited > timeout:
+                self.close(kill=True)
+                raise RuntimeError(f"the force fit's process did not start in {timeout:.0f} s")
+        try:
+            return self._conn.recv()
+        except EOFError:
+            raise RuntimeError(f"the force fit's process ended (exit code {self._proc.exitcode})") from None
+
+    def update(self, images: Sequence[np.ndarray], q: np.ndarray | None = None, *, progress=None,
+               should_stop: Callable[[], bool] | None = None):
+        """The next frame's estimate, as the wrapped tracker's ``update`` gives it (``q``: the
+        joints, for the untared tracker)."""
+        if not self._started:
+            kind, value = self._wait(should_stop, START_TIMEOUT_S)
+            if kind == "error":
+                self.close(kill=True)
+                raise value
+            self._started = True
+        if self._proc.exitcode is not None:
+            raise RuntimeError(f"the force fit's process ended (exit code {self._proc.exitcode})")
+        self._conn.send(("update", [np.asarray(im) for im in images], None if q is None else np.asarray(q, float)))
+        kind, value = self._wait(should_stop)
+        if kind == "error":
+            raise value
+        return value
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def close(self, *, kill: bool = False) -> None:
+        """End the child: asked (it finishes its frame), or killed (``kill``)."""
+        if self._proc.is_alive() and not kill:
+            try:
+                self._conn.send(("close",))
+            except (OSError, ValueError):
+                pass
+            self._proc.join(2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(2.0)
+        self._conn.close()
