@@ -11,14 +11,18 @@ recording or the browser it is the cores that are short, and a process did no be
 
 :class:`ForceTrackerProcess` wraps :class:`model.estimation.ForceTracker` (tared) or
 :class:`model.estimation.UntaredForceTracker` in a child process that lives as long as its run.
-Its ``update`` has the trackers' signature. The frames go to the child and the estimate comes
-back by pickle (10 MB of images, about 10 ms). A cancelled run kills the child, which is
-mid-frame and cannot be asked. A child that dies fails the run with its exit code.
+Its ``update`` has the trackers' signature. The frames go to the child through a block of
+shared memory: the parent writes them into it and the child copies them out, 10 MB each way.
+Sent by pickle through the pipe, they had cost 25 ms of the parent's CPU and 18 ms of the
+child's a frame set. The estimate comes back by pickle (25 kB). A cancelled run kills the
+child, which is mid-frame and cannot be asked. A child that dies fails the run with its exit
+code.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+from multiprocessing import shared_memory
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -40,19 +44,32 @@ def _serve(conn, kind: str, args: tuple, kwargs: dict) -> None:  # pragma: no co
         conn.send(("error", _picklable(exc)))
         return
     conn.send(("ready", None))
-    while True:
-        try:
-            msg = conn.recv()
-        except EOFError:
-            return
-        if msg[0] == "close":
-            return
-        _, images, q = msg
-        try:
-            est = tracker.update(images) if kind == "tared" else tracker.update(images, q)
-            conn.send(("ok", est))
-        except Exception as exc:  # noqa: BLE001 - said to the parent, which raises it
-            conn.send(("error", _picklable(exc)))
+    shm: shared_memory.SharedMemory | None = None
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:
+                return
+            if msg[0] == "close":
+                return
+            _, name, layout, q = msg
+            try:
+                if shm is None or shm.name != name:
+                    if shm is not None:
+                        shm.close()
+                    # a spawned child shares the parent's resource tracker: the block stays the parent's
+                    shm = shared_memory.SharedMemory(name=name)
+                # copied out: the tracker keeps the last frame's views, and the block is the next frame's
+                images = [np.array(np.ndarray(shape, dtype=np.dtype(dtype), buffer=shm.buf, offset=offset))
+                          for offset, shape, dtype in layout]
+                est = tracker.update(images) if kind == "tared" else tracker.update(images, q)
+                conn.send(("ok", est))
+            except Exception as exc:  # noqa: BLE001 - said to the parent, which raises it
+                conn.send(("error", _picklable(exc)))
+    finally:
+        if shm is not None:
+            shm.close()
 
 
 def _picklable(exc: Exception) -> Exception:
@@ -89,6 +106,7 @@ class ForceTrackerProcess:
         self._proc.start()
         child.close()
         self._started = False
+        self._shm: shared_memory.SharedMemory | None = None
 
     def _wait(self, should_stop: Callable[[], bool] | None, timeout: float | None = None) -> tuple[str, Any]:
         waited = 0.0
@@ -119,11 +137,32 @@ class ForceTrackerProcess:
             self._started = True
         if self._proc.exitcode is not None:
             raise RuntimeError(f"the force fit's process ended (exit code {self._proc.exitcode})")
-        self._conn.send(("update", [np.asarray(im) for im in images], None if q is None else np.asarray(q, float)))
+        self._conn.send(("update", *self._put(images), None if q is None else np.asarray(q, float)))
         kind, value = self._wait(should_stop)
         if kind == "error":
             raise value
         return value
+
+    def _put(self, images: Sequence[np.ndarray]) -> tuple[str, list]:
+        """The images written into the shared block (made larger when they outgrow it): its name
+        and each image's (offset, shape, dtype)."""
+        arrays = [np.ascontiguousarray(im) for im in images]
+        layout, offset = [], 0
+        for a in arrays:
+            layout.append((offset, a.shape, a.dtype.str))
+            offset += (a.nbytes + 63) // 64 * 64
+        if self._shm is None or self._shm.size < offset:
+            self._release()
+            self._shm = shared_memory.SharedMemory(create=True, size=max(offset, 1))
+        for a, (start, _, _) in zip(arrays, layout):
+            np.ndarray(a.shape, dtype=a.dtype, buffer=self._shm.buf, offset=start)[...] = a
+        return self._shm.name, layout
+
+    def _release(self) -> None:
+        if self._shm is not None:
+            self._shm.close()
+            self._shm.unlink()
+            self._shm = None
 
     @property
     def alive(self) -> bool:
@@ -141,3 +180,4 @@ class ForceTrackerProcess:
             self._proc.kill()
             self._proc.join(2.0)
         self._conn.close()
+        self._release()

@@ -5,6 +5,7 @@ its run."""
 from __future__ import annotations
 
 import time
+from multiprocessing import shared_memory
 
 import numpy as np
 import pytest
@@ -48,10 +49,13 @@ def test_the_child_gives_the_estimates_the_trackers_give_in_this_process(twin_an
             assert np.array_equal(c.force, d.force) and np.array_equal(c.covariance, d.covariance)
             assert d.reliable and d.tared and d.details["tracking"] == c.details["tracking"]
         assert tared_there.reference is ref  # the caller's object, for its identity checks
+        block = there._shm.name  # the frames' shared block
     finally:
         there.close()
         tared_there.close()
     assert not there.alive and not tared_there.alive
+    with pytest.raises(FileNotFoundError):  # unlinked with its child
+        shared_memory.SharedMemory(name=block)
 
 
 def test_an_error_in_the_child_is_raised_in_the_caller_and_the_child_goes_on(twin_and_reference):
