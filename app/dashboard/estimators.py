@@ -21,7 +21,7 @@ from model import RobotConfig
 from model import estimation
 from model.imaging.camera import Camera
 
-from .fit_process import ForceTrackerProcess
+from .fit_process import FitChild, ForceTrackerProcess
 from .parts import Reference
 
 
@@ -69,6 +69,8 @@ class EstimateOutcome:
 
 FIT_PROCESS_KEY = "fit_process"
 """A run's session key: True puts force tracking's fits in a child process (:mod:`.fit_process`)."""
+FIT_CHILD_KEY = "fit_child"
+"""A run's session key: a call that gives a started fit process (a spare) or None."""
 
 
 def _close(tracker: Any) -> None:
@@ -76,10 +78,18 @@ def _close(tracker: Any) -> None:
         tracker.close()
 
 
-def close_session(session: dict[str, Any]) -> None:
-    """End what a run's session holds (a fit process); the run is over."""
+def _child(session: dict[str, Any]) -> FitChild | None:
+    take = session.get(FIT_CHILD_KEY)
+    return take() if callable(take) else None
+
+
+def close_session(session: dict[str, Any]) -> bool:
+    """End what a run's session holds; True if it held a fit process (the run is over)."""
+    held = False
     for value in session.values():
+        held |= isinstance(value, ForceTrackerProcess)
         _close(value)
+    return held
 
 
 def methods(kind: str) -> tuple[str, ...]:
@@ -134,7 +144,8 @@ def _force(request: EstimateRequest, report, cancelled, session, context) -> Est
             _close(tracker)
             kwargs = dict(method=request.method, z_only=opts.z_only, options=request.estimator_options())
             tracker = session["force_tracker"] = (
-                ForceTrackerProcess("tared", request.cameras, request.config, reference=ref.estimate, **kwargs)
+                ForceTrackerProcess("tared", request.cameras, request.config, reference=ref.estimate,
+                                    child=_child(session), **kwargs)
                 if in_process else estimation.ForceTracker(list(request.cameras), request.config, ref.estimate,
                                                            **kwargs))
         est = tracker.update(request.images, progress=report, should_stop=cancelled)
@@ -145,7 +156,8 @@ def _force(request: EstimateRequest, report, cancelled, session, context) -> Est
             _close(tracker)
             kwargs = dict(method=request.method, z_only=opts.z_only, options=request.estimator_options())
             tracker = session["untared_tracker"] = (
-                ForceTrackerProcess("untared", request.cameras, request.config, **kwargs) if in_process
+                ForceTrackerProcess("untared", request.cameras, request.config, child=_child(session), **kwargs)
+                if in_process
                 else estimation.UntaredForceTracker(list(request.cameras), request.config, **kwargs))
         est = tracker.update(request.images, q, progress=report, should_stop=cancelled)
     else:

@@ -35,8 +35,19 @@ START_TIMEOUT_S = 60.0
 """How long the child may take to import the estimators and build its tracker [s]."""
 
 
-def _serve(conn, kind: str, args: tuple, kwargs: dict) -> None:  # pragma: no cover - runs in the child
-    """The child: build the tracker, then answer ``("update", images, q)`` until ``("close",)``."""
+def _serve(conn, warm: tuple | None) -> None:  # pragma: no cover - runs in the child
+    """The child: warm up (``warm``: cameras and config), wait for ``("init", kind, args,
+    kwargs)`` and build that tracker, then answer ``("update", block, layout, q)`` until
+    ``("close",)``."""
+    if warm is not None:
+        _warm_up(*warm)
+    try:
+        msg = conn.recv()
+    except EOFError:
+        return
+    if msg[0] != "init":
+        return
+    _, kind, args, kwargs = msg
     try:
         cls = estimation.ForceTracker if kind == "tared" else estimation.UntaredForceTracker
         tracker = cls(*args, **kwargs)
@@ -72,6 +83,54 @@ def _serve(conn, kind: str, args: tuple, kwargs: dict) -> None:  # pragma: no co
             shm.close()
 
 
+def _warm_up(cameras, config) -> None:  # pragma: no cover - runs in the child
+    """One tared and one untared tracked frame on the twin's images of these cameras: the
+    compiled kernels load from their caches and the lazy imports happen now, not in a run's
+    first frame (1.0 s of it, against 0.12 s for the next)."""
+    try:
+        from model.imaging.twin import make_twin, twin_images
+
+        twin = make_twin(0, perturb=False, nominal_cameras=list(cameras), nominal_config=config)
+        q = np.full(3, 0.5 * (float(config.joint_min) + float(config.joint_max)))
+        unloaded = twin_images(twin, q, rng=0)
+        ref = estimation.estimate_joints(unloaded, list(cameras), config, q0=q)
+        estimation.ForceTracker(list(cameras), config, ref).update(twin_images(twin, q, (0.0, 0.0, -0.2), rng=1))
+        estimation.UntaredForceTracker(list(cameras), config).update(unloaded, q)
+    except Exception:  # noqa: BLE001 - a warm-up that fails leaves a child that is merely cold
+        pass
+
+
+class FitChild:
+    """A started child process, not yet given its tracker: ``warm`` (cameras, config) makes it
+    warm up while it waits (:func:`_warm_up`). The runs service keeps one ready, so that a
+    force tracking run's first estimate does not wait for a process to start (1 s) and its
+    first frame (1 s more)."""
+
+    def __init__(self, warm: tuple | None = None) -> None:
+        ctx = mp.get_context("spawn")  # a fork would copy the server's threads' locks
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_serve, args=(child, warm), daemon=True, name="trirod-fit")
+        self.proc.start()
+        child.close()
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive()
+
+    def close(self, *, kill: bool = False) -> None:
+        """End the child: asked (it finishes its frame), or killed (``kill``)."""
+        if self.proc.is_alive() and not kill:
+            try:
+                self.conn.send(("close",))
+            except (OSError, ValueError):
+                pass
+            self.proc.join(2.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(2.0)
+        self.conn.close()
+
+
 def _picklable(exc: Exception) -> Exception:
     import pickle
 
@@ -88,7 +147,7 @@ class ForceTrackerProcess:
     checks; ``reference`` is the caller's own object (identity checks work as with a tracker)."""
 
     def __init__(self, kind: str, cameras: Sequence[Any], config: Any, *, method: str, z_only: bool,
-                 options: Any = None, reference: Any = None) -> None:
+                 options: Any = None, reference: Any = None, child: FitChild | None = None) -> None:
         if kind not in ("tared", "untared"):
             raise ValueError(f"kind: 'tared' or 'untared', not {kind!r}")
         if kind == "tared" and reference is None:
@@ -99,12 +158,9 @@ class ForceTrackerProcess:
         self.reference = reference
         args: tuple = (list(cameras), config) + ((reference,) if kind == "tared" else ())
         kwargs = {"method": method, "z_only": bool(z_only), "options": options}
-        ctx = mp.get_context("spawn")  # a fork would copy the server's threads' locks
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, kind, args, kwargs), daemon=True,
-                                 name=f"trirod-fit-{kind}")
-        self._proc.start()
-        child.close()
+        self._child = child if child is not None and child.alive else FitChild()
+        self._conn, self._proc = self._child.conn, self._child.proc
+        self._conn.send(("init", kind, args, kwargs))
         self._started = False
         self._shm: shared_memory.SharedMemory | None = None
 
@@ -170,14 +226,5 @@ class ForceTrackerProcess:
 
     def close(self, *, kill: bool = False) -> None:
         """End the child: asked (it finishes its frame), or killed (``kill``)."""
-        if self._proc.is_alive() and not kill:
-            try:
-                self._conn.send(("close",))
-            except (OSError, ValueError):
-                pass
-            self._proc.join(2.0)
-        if self._proc.is_alive():
-            self._proc.kill()
-            self._proc.join(2.0)
-        self._conn.close()
+        self._child.close(kill=kill)
         self._release()

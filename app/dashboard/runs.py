@@ -33,6 +33,7 @@ from model.estimation import (JointEstimate, estimation_config, measure_sphere, 
 from model.mechanics.solver import validate_joints
 
 from . import estimators
+from .fit_process import FitChild
 from .force import ForceStream
 from .hub import Hub
 from .interfaces import Capture
@@ -83,6 +84,8 @@ class RunService:
         teleoperation master share)."""
         self.hub = hub
         self._fit_process = bool(fit_process)
+        self._spare: FitChild | None = None
+        """A started, warmed fit process the next force tracking run takes (``fit_process``)."""
         self.motion = motion
         self.force = force
         self._estimator = estimate
@@ -111,6 +114,17 @@ class RunService:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._loop, name="trirod-runs", daemon=True)
         self._thread.start()
+        self._restock()
+
+    def _restock(self) -> None:
+        """Start a spare fit process (warming up on the setup's cameras) if there is none."""
+        if self._fit_process and not self._shutdown.is_set() and (self._spare is None or not self._spare.alive):
+            setup = self.hub.setup
+            self._spare = FitChild((list(setup.cameras), setup.config))
+
+    def _take_spare(self) -> FitChild | None:
+        spare, self._spare = self._spare, None
+        return spare
 
     def close(self) -> None:
         """Stop the thread; runs still queued or running are marked interrupted."""
@@ -121,6 +135,9 @@ class RunService:
             self._thread.join(10.0)
         self._pool.shutdown(wait=False, cancel_futures=True)
         self._keeper.shutdown(wait=True)  # a reference being written to the store is written whole
+        spare = self._take_spare()
+        if spare is not None:
+            spare.close(kill=True)
         self.store.mark_interrupted()
 
     # ------------------------------------------------------------------ commands (any thread)
@@ -296,7 +313,7 @@ class RunService:
         opts = job.run.options
         track = opts.track
         duration = opts.duration_s or (TRACK_DEFAULT_S if track else 0.0)
-        session: dict = {estimators.FIT_PROCESS_KEY: self._fit_process}
+        session: dict = {estimators.FIT_PROCESS_KEY: self._fit_process, estimators.FIT_CHILD_KEY: self._take_spare}
         stamps: deque = deque(maxlen=10)
         last_store = 0.0
         pending: cf.Future | None = None
@@ -348,7 +365,8 @@ class RunService:
         finally:
             if pending is not None:
                 pending.cancel()
-            estimators.close_session(session)
+            if estimators.close_session(session):
+                self._restock()  # the spare it took, replaced once the run is over (not during it)
 
     def _position(self, job: _Job, timings: dict, started: float) -> None:
         """Vision-corrected positioning (:func:`model.estimation.position_with_feedback`): each move

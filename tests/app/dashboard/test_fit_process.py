@@ -12,7 +12,7 @@ import pytest
 
 from app.contracts.estimates import EstimationOptions
 from app.dashboard import estimators
-from app.dashboard.fit_process import ForceTrackerProcess
+from app.dashboard.fit_process import FitChild, ForceTrackerProcess
 from app.dashboard.parts import Reference
 from model import DEFAULT_CONFIG
 from model.errors import InvalidRequest
@@ -86,7 +86,8 @@ def test_a_cancelled_frame_kills_the_child_and_says_cancelled(twin_and_reference
 def test_a_tracking_run_session_fits_in_a_child_and_ends_it(twin_and_reference):
     twin, est = twin_and_reference
     ref = Reference(run_id="ref", captured_at=0.0, q=np.asarray(est.q), q_at_capture=Q, load_warning="", estimate=est)
-    session: dict = {estimators.FIT_PROCESS_KEY: True}
+    spares = [FitChild((twin.nominal_cameras, DEFAULT_CONFIG))]  # warms up on these cameras meanwhile
+    session: dict = {estimators.FIT_PROCESS_KEY: True, estimators.FIT_CHILD_KEY: lambda: spares.pop() if spares else None}
     for opts in (EstimationOptions(track=True), EstimationOptions(track=True, tare=False)):
         request = estimators.EstimateRequest("force", "geom-lm", opts, twin_images(twin, Q, F, rng=5),
                                              twin.nominal_cameras, DEFAULT_CONFIG, Q, ref, "run", 0.0)
@@ -94,8 +95,10 @@ def test_a_tracking_run_session_fits_in_a_child_and_ends_it(twin_and_reference):
         assert out.record.force_n[2] == pytest.approx(F[2], abs=0.05 if not opts.tare else 0.01)
     children = [session["force_tracker"], session["untared_tracker"]]
     assert all(isinstance(c, ForceTrackerProcess) and c.alive for c in children)
-    estimators.close_session(session)
+    assert not spares  # the first tracker took the spare, the second started its own
+    assert estimators.close_session(session)
     assert not any(c.alive for c in children)
+    assert not estimators.close_session({estimators.FIT_PROCESS_KEY: True})  # nothing held
 
 
 def test_a_tracker_kind_without_its_reference_is_refused():
