@@ -11,6 +11,8 @@ recording or the browser it is the cores that are short, and a process did no be
 
 :class:`ForceTrackerProcess` wraps :class:`model.estimation.ForceTracker` (tared) or
 :class:`model.estimation.UntaredForceTracker` in a child process that lives as long as its run.
+The child is a :class:`FitChild`, started ahead (the runs service keeps one spare, warmed up on
+the setup's cameras) or on demand.
 Its ``update`` has the trackers' signature. The frames go to the child through a block of
 shared memory: the parent writes them into it and the child copies them out, 10 MB each way.
 Sent by pickle through the pipe, they had cost 25 ms of the parent's CPU and 18 ms of the
