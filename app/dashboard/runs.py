@@ -313,7 +313,15 @@ class RunService:
         opts = job.run.options
         track = opts.track
         duration = opts.duration_s or (TRACK_DEFAULT_S if track else 0.0)
-        session: dict = {estimators.FIT_PROCESS_KEY: self._fit_process, estimators.FIT_CHILD_KEY: self._take_spare}
+        taken: list[FitChild] = []
+
+        def take_spare() -> FitChild | None:
+            child = self._take_spare()
+            if child is not None:
+                taken.append(child)
+            return child
+
+        session: dict = {estimators.FIT_PROCESS_KEY: self._fit_process, estimators.FIT_CHILD_KEY: take_spare}
         stamps: deque = deque(maxlen=10)
         last_store = 0.0
         pending: cf.Future | None = None
@@ -365,7 +373,10 @@ class RunService:
         finally:
             if pending is not None:
                 pending.cancel()
-            if estimators.close_session(session):
+            held = estimators.close_session(session)
+            for child in taken:  # ended with its tracker, or taken and never used
+                child.close(kill=True)
+            if held or taken:
                 self._restock()  # the spare it took, replaced once the run is over (not during it)
 
     def _position(self, job: _Job, timings: dict, started: float) -> None:

@@ -185,3 +185,42 @@ def test_a_run_fails_with_the_reason_when_the_robot_does_not_settle(world, monke
     motion.move_joints(np.radians([30.0, 0.0, 0.0])).result(2)
     run = _finished(store, _submit(runs, "joints").id)
     assert run.status == "failed" and "did not settle within 0.3 s" in run.message
+
+
+def test_with_fit_processes_the_service_keeps_one_spare_and_offers_it_to_one_run(tmp_path):
+    """``fit_process``: a spare fit process is started with the service, a run's session hands it
+    out once (a second ask within the run gets none), the run's end ends it (used or not) and
+    starts the next spare, and the service's close ends that one."""
+    from app.dashboard import estimators
+
+    hub = make_hub()
+    motion = MotionService(hub, FakeRobot(speed=D(60)), rate_hz=200.0)
+    hub.publish(motion.initial_part())
+    previews = PreviewService(hub, FakeCameras(), rate_hz=20.0, preview_width=160)
+    store = RunStore(tmp_path / "runs.sqlite3")
+    taken = []
+
+    def estimate(request, progress, cancelled, session):
+        take = session[estimators.FIT_CHILD_KEY]
+        taken.append((session[estimators.FIT_PROCESS_KEY], take(), take()))
+        return FakeEstimator(delay=0.0)(request, progress, cancelled, session)
+
+    runs = RunService(hub, store, previews, motion=motion, estimate=estimate, warm_up=False, fit_process=True)
+    hub.publish(runs.initial_part())
+    for service in (motion, previews, runs):
+        service.start()
+    try:
+        spare = runs._spare
+        assert spare is not None and spare.alive
+        run = _submit(runs, "joints")
+        _finished(store, run.id)
+        assert taken and taken[0][0] is True and taken[0][1] is spare and taken[0][2] is None
+        wait_for(lambda: not spare.alive and runs._spare is not None, 10.0)
+        restocked = runs._spare
+        assert restocked is not spare and restocked.alive
+    finally:
+        runs.close()
+        previews.close()
+        motion.close()
+        store.close()
+    assert not restocked.alive and runs._spare is None
