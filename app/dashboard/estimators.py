@@ -21,7 +21,7 @@ from model import RobotConfig
 from model import estimation
 from model.imaging.camera import Camera
 
-from .fit_process import FitChild, ForceTrackerProcess
+from .fit_process import ForceTrackerProcess
 from .parts import Reference
 
 
@@ -78,18 +78,24 @@ def _close(tracker: Any) -> None:
         tracker.close()
 
 
-def _child(session: dict[str, Any]) -> FitChild | None:
-    take = session.get(FIT_CHILD_KEY)
-    return take() if callable(take) else None
+def _new_tracker(kind: str, request: EstimateRequest, session: dict[str, Any], reference, old: Any):
+    """A force tracker of ``kind`` ("tared" on ``reference``, or "untared") for the run, in a
+    child process when the session says so (taking its spare, if any); ``old`` is ended."""
+    _close(old)
+    kwargs = dict(method=request.method, z_only=request.options.z_only, options=request.estimator_options())
+    if session.get(FIT_PROCESS_KEY):
+        take = session.get(FIT_CHILD_KEY)
+        return ForceTrackerProcess(kind, request.cameras, request.config, reference=reference,
+                                   child=take() if callable(take) else None, **kwargs)
+    if kind == "tared":
+        return estimation.ForceTracker(list(request.cameras), request.config, reference, **kwargs)
+    return estimation.UntaredForceTracker(list(request.cameras), request.config, **kwargs)
 
 
-def close_session(session: dict[str, Any]) -> bool:
-    """End what a run's session holds; True if it held a fit process (the run is over)."""
-    held = False
+def close_session(session: dict[str, Any]) -> None:
+    """End what a run's session holds (its fit processes): the run is over."""
     for value in session.values():
-        held |= isinstance(value, ForceTrackerProcess)
         _close(value)
-    return held
 
 
 def methods(kind: str) -> tuple[str, ...]:
@@ -136,29 +142,17 @@ def _force(request: EstimateRequest, report, cancelled, session, context) -> Est
     opts = request.options
     ref = request.reference if opts.tare else None
     q = request.q_hint if ref is None else np.asarray(ref.q, dtype=float)
-    in_process = bool(session.get(FIT_PROCESS_KEY))
     if opts.track and ref is not None and not opts.free_joints:
         # frame by frame from the last estimate (about half the cost of a full one)
         tracker = session.get("force_tracker")
         if tracker is None or tracker.reference is not ref.estimate or tracker.config is not request.config:
-            _close(tracker)
-            kwargs = dict(method=request.method, z_only=opts.z_only, options=request.estimator_options())
-            tracker = session["force_tracker"] = (
-                ForceTrackerProcess("tared", request.cameras, request.config, reference=ref.estimate,
-                                    child=_child(session), **kwargs)
-                if in_process else estimation.ForceTracker(list(request.cameras), request.config, ref.estimate,
-                                                           **kwargs))
+            tracker = session["force_tracker"] = _new_tracker("tared", request, session, ref.estimate, tracker)
         est = tracker.update(request.images, progress=report, should_stop=cancelled)
     elif opts.track and ref is None and not opts.free_joints:
         # untared frame by frame at the present joints (a master moving the robot): each from the last
         tracker = session.get("untared_tracker")
         if tracker is None or tracker.config is not request.config or tracker.z_only != opts.z_only:
-            _close(tracker)
-            kwargs = dict(method=request.method, z_only=opts.z_only, options=request.estimator_options())
-            tracker = session["untared_tracker"] = (
-                ForceTrackerProcess("untared", request.cameras, request.config, child=_child(session), **kwargs)
-                if in_process
-                else estimation.UntaredForceTracker(list(request.cameras), request.config, **kwargs))
+            tracker = session["untared_tracker"] = _new_tracker("untared", request, session, None, tracker)
         est = tracker.update(request.images, q, progress=report, should_stop=cancelled)
     else:
         est = estimation.estimate_force(

@@ -373,11 +373,10 @@ class RunService:
         finally:
             if pending is not None:
                 pending.cancel()
-            held = estimators.close_session(session)
+            estimators.close_session(session)
             for child in taken:  # ended with its tracker, or taken and never used
                 child.close(kill=True)
-            if held or taken:
-                self._restock()  # the spare it took, replaced once the run is over (not during it)
+            self._restock()  # a spare taken (or lost) is replaced once the run is over, not during it
 
     def _position(self, job: _Job, timings: dict, started: float) -> None:
         """Vision-corrected positioning (:func:`model.estimation.position_with_feedback`): each move

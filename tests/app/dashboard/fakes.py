@@ -153,3 +153,17 @@ def started_motion(robot, *, config=None, rate_hz: float = 200.0, max_joint_spee
     hub.publish(motion.initial_part())
     motion.start()
     return hub, motion
+
+
+def half_twin_and_joints(q: np.ndarray):
+    """(twin, its unloaded joints estimate at ``q``): the noise-free-model twin at half
+    resolution (1280 x 960), for the estimator tests; the estimate is reliable."""
+    from model import DEFAULT_CONFIG
+    from model.estimation import estimate_joints
+    from model.imaging.camera import default_cameras
+    from model.imaging.twin import make_twin, twin_images
+
+    twin = make_twin(1, perturb=False, nominal_cameras=default_cameras(width=1280, height=960))
+    est = estimate_joints(twin_images(twin, q, rng=1), twin.nominal_cameras, DEFAULT_CONFIG, q0=q)
+    assert est.reliable, est.message
+    return twin, est

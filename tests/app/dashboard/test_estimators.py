@@ -10,8 +10,9 @@ from app.dashboard import estimators
 from app.dashboard.parts import Reference
 from model import DEFAULT_CONFIG
 from model.estimation import estimate_joints
-from model.imaging.camera import default_cameras
-from model.imaging.twin import make_twin, twin_images
+from model.imaging.twin import twin_images
+
+from .fakes import half_twin_and_joints
 
 Q = np.radians([20.0, 30.0, 25.0])
 F = (0.0, 0.0, -0.3)
@@ -19,9 +20,7 @@ F = (0.0, 0.0, -0.3)
 
 @pytest.fixture(scope="module")
 def twin_and_reference():
-    twin = make_twin(1, perturb=False, nominal_cameras=default_cameras(width=1280, height=960))
-    est = estimate_joints(twin_images(twin, Q, rng=1), twin.nominal_cameras, DEFAULT_CONFIG, q0=Q)
-    assert est.reliable, est.message
+    twin, est = half_twin_and_joints(Q)
     ref = Reference(run_id="ref", captured_at=0.0, q=np.asarray(est.q), q_at_capture=Q, load_warning="", estimate=est)
     return twin, ref
 

@@ -16,9 +16,10 @@ from app.dashboard.fit_process import FitChild, ForceTrackerProcess
 from app.dashboard.parts import Reference
 from model import DEFAULT_CONFIG
 from model.errors import InvalidRequest
-from model.estimation import Cancelled, ForceTracker, UntaredForceTracker, estimate_joints
-from model.imaging.camera import default_cameras
-from model.imaging.twin import make_twin, twin_images
+from model.estimation import Cancelled, ForceTracker, UntaredForceTracker
+from model.imaging.twin import twin_images
+
+from .fakes import half_twin_and_joints
 
 Q = np.radians([20.0, 30.0, 25.0])
 F = (0.02, 0.0, -0.3)
@@ -26,10 +27,7 @@ F = (0.02, 0.0, -0.3)
 
 @pytest.fixture(scope="module")
 def twin_and_reference():
-    twin = make_twin(1, perturb=False, nominal_cameras=default_cameras(width=1280, height=960))
-    est = estimate_joints(twin_images(twin, Q, rng=1), twin.nominal_cameras, DEFAULT_CONFIG, q0=Q)
-    assert est.reliable, est.message
-    return twin, est
+    return half_twin_and_joints(Q)
 
 
 def test_the_child_gives_the_estimates_the_trackers_give_in_this_process(twin_and_reference):
@@ -96,9 +94,9 @@ def test_a_tracking_run_session_fits_in_a_child_and_ends_it(twin_and_reference):
     children = [session["force_tracker"], session["untared_tracker"]]
     assert all(isinstance(c, ForceTrackerProcess) and c.alive for c in children)
     assert not spares  # the first tracker took the spare, the second started its own
-    assert estimators.close_session(session)
+    estimators.close_session(session)
     assert not any(c.alive for c in children)
-    assert not estimators.close_session({estimators.FIT_PROCESS_KEY: True})  # nothing held
+    estimators.close_session({estimators.FIT_PROCESS_KEY: True})  # nothing held: nothing to end
 
 
 def test_a_tracker_kind_without_its_reference_is_refused():
