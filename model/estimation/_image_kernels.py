@@ -1,6 +1,6 @@
 """Compiled inner loops of the geometric estimator's image side (Numba).
 
-Two loops that a tracked frame runs tens of times and that NumPy spends most of its time on
+Loops that a tracked frame runs tens of times and that NumPy spends most of its time on
 building temporaries for:
 
 - :func:`profile_samples`: the grey levels along each node's normal, averaged over a strip
@@ -9,6 +9,8 @@ building temporaries for:
   :func:`.observe.sample_bilinear` in the same order, so the samples are the same numbers.
 - :func:`segment_clearance`: each point's smallest distance to a set of segments, less a
   radius per segment (the node selection's "is another rod, an arm, near this node?").
+- :func:`nearest_segments`: each band pixel's nearest centreline segment of its rod, from a
+  first guess (the photometric band's drawn labels).
 
 Hand-written: neither is a library call (OpenCV's remap quantises its weights, and SciPy has
 no point-to-segments distance); NumPy forms a (points x segments) array for each.
@@ -93,3 +95,50 @@ def segment_clearance(points: np.ndarray, a: np.ndarray, b: np.ndarray, radius: 
                        np.ascontiguousarray(b, dtype=np.float64).reshape(-1, 2),
                        np.ascontiguousarray(np.broadcast_to(radius, (np.shape(a)[0],)), dtype=np.float64), out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _nearest_segments(p, seg0, pix, M, seg_ok, reach, seg_out, t_out, d_out):  # pragma: no cover - numba
+    for k in range(p.shape[0]):
+        px = p[k, 0]
+        py = p[k, 1]
+        r = seg0[k] // (M - 1)
+        m0 = seg0[k] % (M - 1)
+        best = np.inf
+        best_m = m0
+        best_t = 0.0
+        for m in range(max(0, m0 - reach), min(M - 1, m0 + reach + 1)):
+            if not seg_ok[r, m]:
+                continue
+            ax = pix[r, m, 0]
+            ay = pix[r, m, 1]
+            dx = pix[r, m + 1, 0] - ax
+            dy = pix[r, m + 1, 1] - ay
+            t = ((px - ax) * dx + (py - ay) * dy) / max(dx * dx + dy * dy, 1e-12)
+            t = min(max(t, 0.0), 1.0)
+            ex = px - (ax + t * dx)
+            ey = py - (ay + t * dy)
+            d = ex * ex + ey * ey
+            if d < best:
+                best = d
+                best_m = m
+                best_t = t
+        seg_out[k] = r * (M - 1) + best_m
+        t_out[k] = best_t
+        d_out[k] = np.sqrt(best)
+
+
+def nearest_segments(points: np.ndarray, seg0: np.ndarray, pix: np.ndarray, seg_ok: np.ndarray,
+                     reach: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point's nearest selected segment of its own rod, searched within ``reach``
+    segments of a first guess ``seg0`` (a global index ``r (M - 1) + m``, e.g. a thick line's
+    label, which the last segment drawn over a pixel wins): the segment, the foot's position
+    ``t`` along it and the distance [px]. ``pix`` (R, M, 2) the centrelines' image points,
+    ``seg_ok`` (R, M - 1) the selected segments."""
+    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    n = p.shape[0]
+    seg, t, d = np.empty(n, np.int64), np.empty(n, np.float64), np.empty(n, np.float64)
+    if n:
+        _nearest_segments(p, np.ascontiguousarray(seg0, dtype=np.int64), np.ascontiguousarray(pix, dtype=np.float64),
+                          int(pix.shape[1]), np.ascontiguousarray(seg_ok), int(reach), seg, t, d)
+    return seg, t, d

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
 import numpy as np
 
@@ -34,6 +36,7 @@ from numba import njit
 from ..mechanics.config import RobotConfig
 from ..mechanics.solver import Equilibrium
 from . import geometric as geo
+from ._image_kernels import nearest_segments
 from .observe import Observation
 
 
@@ -70,6 +73,9 @@ def _residuals(xy, seg, t, M, D, dD, ref, gx, gy, origin, observed, e, J):  # pr
             duy = (1.0 - tt) * dD[i0, 1, j] + tt * dD[i0 + 1, 1, j]
             J[k, j] = gxv * dux + gyv * duy
 
+
+MAX_SEGMENT_SEARCH = 64
+"""How many segments either side of a band pixel's drawn label its nearest is searched among."""
 
 SETTLED_N = 2e-4
 """A step of the force below this [N] counts as settled whatever the estimate's sd."""
@@ -125,6 +131,7 @@ def _band(view_ref, pix: np.ndarray, use: np.ndarray, half_width: np.ndarray, ex
     shift = 4
     scale = 1 << shift
     idx = 0
+    th_max = 1
     for r in range(R):
         for m in range(M - 1):
             idx += 1
@@ -133,19 +140,20 @@ def _band(view_ref, pix: np.ndarray, use: np.ndarray, half_width: np.ndarray, ex
             a = np.round((pix[r, m] - [x0, y0]) * scale).astype(int)
             b = np.round((pix[r, m + 1] - [x0, y0]) * scale).astype(int)
             th = int(2 * np.ceil(max(half_width[r, m], half_width[r, m + 1]) + extra) + 1)
+            th_max = max(th_max, th)
             cv2.line(lab, tuple(int(v) for v in a), tuple(int(v) for v in b), idx, th, cv2.LINE_8, shift)
     ys, xs = np.nonzero(lab)
     if xs.size == 0:
         return None
-    seg = lab[ys, xs].astype(np.int64) - 1
     xy = np.column_stack([xs + x0, ys + y0]).astype(np.float64)
+    # A thick line's label is the last segment drawn over the pixel, often one a few segments
+    # along whose end is farther than the band reaches (segments of 1 px, lines 11 px wide:
+    # four fifths of a webcam's band was lost that way). The nearest segment is searched
+    # among the label's neighbours along the rod, as many as the line's radius spans.
+    lengths = np.linalg.norm(np.diff(pix, axis=1), axis=-1)[seg_ok]
+    span = int(min(MAX_SEGMENT_SEARCH, math.ceil(0.5 * th_max / max(float(lengths.min()), 0.05)) + 1))
+    seg, t, dist = nearest_segments(xy, lab[ys, xs].astype(np.int64) - 1, pix, seg_ok, span)
     r, m = np.divmod(seg, M - 1)
-    a = pix[r, m]
-    b = pix[r, m + 1]
-    d = b - a
-    t = np.clip(np.sum((xy - a) * d, -1) / np.maximum(np.sum(d * d, -1), 1e-12), 0.0, 1.0)
-    c = a + t[:, None] * d
-    dist = np.sqrt(np.sum((xy - c) ** 2, -1))
     hw = (1 - t) * half_width[r, m] + t * half_width[r, m + 1]
     keep = dist <= hw + extra
     ref = view_ref.grey[y0:y1, x0:x1].astype(np.float64)
