@@ -437,6 +437,7 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
     hw = 0.5 * config.rod_diameter * obs.views[0].camera.fx / float(
         np.median(obs.views[0].camera.depth(np.asarray(initial.rod_points).reshape(-1, 3))))
     window = hw + opts.tare_window_px
+    rod_px = image_rod_width_px(obs, initial, config)
     sel = ref = None
     if reference is not None:
         if not np.allclose(reference.q, q, atol=1e-6):
@@ -515,14 +516,14 @@ def estimate_force_geom(obs: Observation, config: RobotConfig, q: np.ndarray, *,
     v = params.full(x)
     idx = np.array(free)
     if gain is not None and ref is not None:
-        gain, cov_model = _tared_model_covariance(gain, reference, u, v[3:], idx, z_only=z_only)
+        gain, cov_model = _tared_model_covariance(gain, reference, u, v[3:], idx, z_only=z_only, rod_width_px=rod_px)
     elif gain is not None:
         cov_model = unc.propagate(gain, u)
         if fit.covariance_noise is not None:
             cov = fit.covariance_noise  # (as for the joints: the misfit is in the model's part)
 
     if photometric and ph is not None:
-        cov = cov + cameras_misfit(ph, v[3:], free, z_only=z_only, floor=cov_model is not None)
+        cov = cov + cameras_misfit(ph, v[3:], free, z_only=z_only, floor=cov_model is not None, rod_width_px=rod_px)
 
     def embed(c):
         out = np.zeros((6, 6))
@@ -602,11 +603,13 @@ def track_tared_force(obs: Observation, config: RobotConfig, reference: JointEst
     v = params.full(ph.x)
     cov6 = np.zeros((6, 6))
     idx = np.array(free)
+    rod_px = image_rod_width_px(obs, reference.equilibrium, config)
     cov6[np.ix_(idx, idx)] = ph.covariance + cameras_misfit(ph, v[3:], free, z_only=z_only,
-                                                            floor=ph.model_gain is not None)
+                                                            floor=ph.model_gain is not None, rod_width_px=rod_px)
     noise, model, gain = cov6[3:, 3:].copy(), None, None
     if ph.model_gain is not None:  # the model's part, as the full estimate has it
-        gain, c = _tared_model_covariance(_at_force(ph.model_gain, v[3:]), reference, u, v[3:], idx, z_only=z_only)
+        gain, c = _tared_model_covariance(_at_force(ph.model_gain, v[3:]), reference, u, v[3:], idx, z_only=z_only,
+                                          rod_width_px=rod_px)
         m6 = np.zeros((6, 6))
         m6[np.ix_(idx, idx)] = c
         model = m6[3:, 3:]
@@ -626,7 +629,17 @@ def track_tared_force(obs: Observation, config: RobotConfig, reference: JointEst
     )
 
 
-def cameras_misfit(ph, force: np.ndarray, free, *, z_only: bool, floor: bool) -> np.ndarray:
+def image_rod_width_px(obs: Observation, eq, config: RobotConfig) -> float:
+    """The rods' width in the observation's images [px], the mean over the cameras of each
+    one's at the median depth of the rods' points of ``eq`` (the tared floor's resolution,
+    :func:`.uncertainty.tared_force_bias`)."""
+    pts = np.asarray(eq.rod_points).reshape(-1, 3)
+    return float(np.mean([config.rod_diameter * v.camera.fx / float(np.median(v.camera.depth(pts)))
+                          for v in obs.views]))
+
+
+def cameras_misfit(ph, force: np.ndarray, free, *, z_only: bool, floor: bool,
+                   rod_width_px: float | None = None) -> np.ndarray:
     """What the two cameras' disagreement adds to a photometric estimate's covariance
     (n_free, n_free): the pixel part's excess over the pixel model, ``(scale - 1) C_pix``
     (:func:`.photometric.camera_split`), beyond the floor for what no parameter explains
@@ -643,7 +656,8 @@ def cameras_misfit(ph, force: np.ndarray, free, *, z_only: bool, floor: bool) ->
         free = np.asarray(free)
         k = np.flatnonzero(free >= 3)
         f_idx = free[k] - 3
-        excess[np.ix_(k, k)] -= unc.tared_force_bias(force, z_only=z_only)[np.ix_(f_idx, f_idx)]
+        excess[np.ix_(k, k)] -= unc.tared_force_bias(force, z_only=z_only,
+                                                     rod_width_px=rod_width_px)[np.ix_(f_idx, f_idx)]
     lam, V = np.linalg.eigh(0.5 * (excess + excess.T))
     return (V * np.maximum(lam, 0.0)) @ V.T
 
@@ -682,7 +696,8 @@ def _displacement_derivatives(reference: JointEstimate, config: RobotConfig,
 
 
 def _tared_model_covariance(gain: np.ndarray, reference: JointEstimate, u: ModelUncertainty, force: np.ndarray,
-                            free: np.ndarray, *, z_only: bool) -> tuple[np.ndarray, np.ndarray]:
+                            free: np.ndarray, *, z_only: bool, rod_width_px: float | None = None
+                            ) -> tuple[np.ndarray, np.ndarray]:
     """A tared force's gain on the model's parameters and its covariance from them, from the
     reference's joints and from what no parameter explains (:func:`.uncertainty.tared_force_bias`
     at ``force`` [N]), over the ``free`` components (indices into joints then force).
@@ -709,7 +724,7 @@ def _tared_model_covariance(gain: np.ndarray, reference: JointEstimate, u: Model
     free = np.asarray(free)
     k = np.flatnonzero(free >= 3)
     f_idx = free[k] - 3
-    cov[np.ix_(k, k)] += unc.tared_force_bias(force, z_only=z_only)[np.ix_(f_idx, f_idx)]
+    cov[np.ix_(k, k)] += unc.tared_force_bias(force, z_only=z_only, rod_width_px=rod_width_px)[np.ix_(f_idx, f_idx)]
     return G, cov
 
 

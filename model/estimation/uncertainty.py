@@ -75,21 +75,34 @@ EI calibration (from 3-D estimates) takes up the 3-D estimate's mean, not this o
 the paper case's calibration on the twin, fz alone is +0.3 % off on average)."""
 
 
-def tared_force_bias(force: np.ndarray, *, z_only: bool = False) -> np.ndarray:
+BIAS_ROD_WIDTH_PX = 7.9
+"""The rods' width in the images :data:`TARED_FORCE_BIAS_SD` was measured on [px] (the paper's
+2560 x 1920 cameras at the robot's middle)."""
+
+
+def tared_force_bias(force: np.ndarray, *, z_only: bool = False, rod_width_px: float | None = None) -> np.ndarray:
     """Covariance (3, 3) [N^2] of :data:`TARED_FORCE_BIAS_SD` at the force ``force`` [N]:
     ``|f|^2 (s_along^2 u u^T + s_across^2 (I - u u^T))``, ``u = f / |f|``; ``z_only``: fz
-    alone, ``(TARED_FZ_BIAS_SD fz)^2`` in the last entry."""
+    alone, ``(TARED_FZ_BIAS_SD fz)^2`` in the last entry.
+
+    ``rod_width_px``: the rods' width in these cameras' images. The image formation moves a
+    rod's image by a fraction of a pixel, and the load's displacement in pixels shrinks with
+    the cameras' resolution, so the relative floor grows as ``BIAS_ROD_WIDTH_PX /
+    rod_width_px`` on coarser cameras (never below the measured one). On the lab benchmark's
+    clean webcam scenes (rods 2.6 to 4.4 px wide) the tared forces' error along the force
+    was 0.88 % RMS, against 0.47 % with the paper's cameras."""
     f = np.asarray(force, float)
+    scale = 1.0 if rod_width_px is None else max(1.0, BIAS_ROD_WIDTH_PX / max(float(rod_width_px), 1e-3))
     if z_only:
         out = np.zeros((3, 3))
-        out[2, 2] = (TARED_FZ_BIAS_SD * f[2]) ** 2
+        out[2, 2] = (scale * TARED_FZ_BIAS_SD * f[2]) ** 2
         return out
     n = float(np.linalg.norm(f))
     if n == 0.0:
         return np.zeros((3, 3))
     uu = np.outer(f, f) / n**2
     along, across = TARED_FORCE_BIAS_SD
-    return n**2 * (along**2 * uu + across**2 * (np.eye(3) - uu))
+    return (scale * n) ** 2 * (along**2 * uu + across**2 * (np.eye(3) - uu))
 
 
 CAMERA_ROTATION, CAMERA_TRANSLATION, CAMERA_FOCAL = 0, 1, 2

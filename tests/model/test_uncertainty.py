@@ -196,3 +196,38 @@ def test_the_pixel_noise_covariance_leaves_out_a_misfit_smooth_along_the_rods():
     r_white = rng.normal(0.0, sigma, C * R * M)
     assert np.allclose(pixel_noise_covariance(J, r_white, ok, 2.0, (C, R, M)),
                        robust_covariance(J, r_white, ok, 2.0, (C, R, M), clustered=False)[0], rtol=0.15)
+
+
+def test_the_tared_floor_grows_as_the_rods_thin_in_the_image_and_never_falls_below_the_measured():
+    f = np.array([0.05, -0.02, -0.4])
+    base = unc.tared_force_bias(f)
+    np.testing.assert_allclose(unc.tared_force_bias(f, rod_width_px=unc.BIAS_ROD_WIDTH_PX), base)
+    np.testing.assert_allclose(unc.tared_force_bias(f, rod_width_px=3 * unc.BIAS_ROD_WIDTH_PX), base)
+    half = unc.BIAS_ROD_WIDTH_PX / 2
+    np.testing.assert_allclose(unc.tared_force_bias(f, rod_width_px=half), 4 * base)
+    np.testing.assert_allclose(unc.tared_force_bias(f, z_only=True, rod_width_px=half),
+                               4 * unc.tared_force_bias(f, z_only=True))
+    # along the force: the measured fraction of |f|, times the resolution's factor
+    u = f / np.linalg.norm(f)
+    along = np.sqrt(u @ unc.tared_force_bias(f, rod_width_px=half) @ u) / np.linalg.norm(f)
+    assert along == pytest.approx(2 * unc.TARED_FORCE_BIAS_SD[0])
+
+
+def test_a_webcams_tared_force_carries_the_wider_floor():
+    from model.estimation.geom_lm import image_rod_width_px
+    from model.imaging.camera import webcam_cameras
+
+    q = np.radians([20.0, 25.0, 30.0])
+    webcam = webcam_cameras(width=1280, height=720, hfov_deg=65.0)
+    twin = make_twin(2, perturb=False, nominal_cameras=webcam)
+    ref = estimate_joints(twin_images(twin, q, rng=0), webcam, DEFAULT_CONFIG, q0=q)
+    est = estimate_force(twin_images(twin, q, (0.0, 0.0, -0.4), rng=1), webcam, DEFAULT_CONFIG, ref.q, reference=ref)
+    width = image_rod_width_px(ref.tare["obs"], ref.equilibrium, DEFAULT_CONFIG)
+    assert 2.0 < width < 3.5  # a 1280 x 720 webcam's rods
+    assert est.reliable
+    # the model's part holds at least the floor at this resolution
+    floor = unc.tared_force_bias(est.force, rod_width_px=width)
+    model_part = np.asarray(est.details["covariance_model"])
+    assert np.all(np.linalg.eigvalsh(model_part - floor) > -1e-12)
+    assert floor[2, 2] > 2.0 * unc.tared_force_bias(est.force)[2, 2]
+    assert abs(est.force[2] + 0.4) < 0.02
