@@ -110,7 +110,7 @@ def run_lab(lab: int, *, seed0: int, scenes: int, log) -> list[dict[str, Any]]:
             occ_cam = int(rng.integers(len(cams)))
             scene = replace(room, occluders=(occluder_for(eq0, twin.cameras[occ_cam], rng),))
         noise = 10_000 * seed + 10 * k
-        row: dict[str, Any] = {"lab": lab, "seed": seed, "cameras": kind, "q_true_deg": np.degrees(q).tolist(),
+        row: dict[str, Any] = {"lab_index": lab, "seed": seed, "cameras": kind, "q_true_deg": np.degrees(q).tolist(),
                                "force_true_n": f.tolist(), "occluded": bool(scene.occluders),
                                "jpeg": scene.jpeg_quality, "motion_blur_px": scene.motion_blur_px}
         for cond in ("lab", "clean"):
