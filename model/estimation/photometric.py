@@ -2,8 +2,9 @@
 
 With the unloaded reference image ``I_ref`` of the same robot at the same joints, the
 loaded image is, up to noise, the reference warped by the rods' image displacement:
-``I(x) = I_ref(x - u(x))``, where ``u(x)`` is the displacement of the nearest projected
-centreline point between the model at zero force and at force ``f``. Gauss-Newton on
+``I(x) = I_ref(x - u(x))``, where ``u(x)`` is the displacement, between the model at zero
+force and at force ``f``, of the rod point that ``x`` shows: the nearest point of the loaded
+model's projected centreline (:func:`_loaded_feet`). Gauss-Newton on
 ``e(x) = I(x) - I_ref(x - u(x; f))`` over the pixels of a band around the rods
 (Lucas-Kanade with the model's displacement field as the motion model) uses every rod
 pixel's intensity slope, not only the edge positions: it comes within a small factor of the
@@ -77,6 +78,11 @@ def _residuals(xy, seg, t, M, D, dD, ref, gx, gy, origin, observed, e, J):  # pr
 MAX_SEGMENT_SEARCH = 64
 """How many segments either side of a band pixel's drawn label its nearest is searched among."""
 
+FEET_REFRESH_PX = 0.1
+"""The band's feet on the loaded rods are found again once a node has moved this far [px]
+since (a foot stale by 0.1 px misplaces the warp by the rod's image rotation times that:
+thousandths of a pixel)."""
+
 SETTLED_N = 2e-4
 """A step of the force below this [N] counts as settled whatever the estimate's sd."""
 
@@ -104,8 +110,9 @@ class PhotometricResult:
 @dataclass(eq=False)
 class _Band:
     xy: np.ndarray  # (K, 2) pixel coordinates
-    seg: np.ndarray  # (K,) global segment index r * (M - 1) + m
+    seg: np.ndarray  # (K,) global segment index r * (M - 1) + m (the reference's nearest)
     t: np.ndarray  # (K,)
+    seg_ok: np.ndarray  # (R, M - 1) the selected segments
     yx: tuple  # integer pixel indices (rows, cols) in the full image
     gx: np.ndarray  # (H', W') reference gradient crop
     gy: np.ndarray
@@ -164,8 +171,24 @@ def _band(view_ref, pix: np.ndarray, use: np.ndarray, half_width: np.ndarray, ex
     if min_slope_fraction > 0 and keep.any():
         slope2 = gx[ys, xs] ** 2 + gy[ys, xs] ** 2
         keep &= slope2 > min_slope_fraction**2 * np.percentile(slope2[keep], 99)
-    return _Band(xy=xy[keep], seg=seg[keep], t=t[keep], yx=(ys[keep] + y0, xs[keep] + x0), gx=gx, gy=gy,
-                 ref=ref, origin=np.array([x0, y0], float))
+    return _Band(xy=xy[keep], seg=seg[keep], t=t[keep], seg_ok=seg_ok, yx=(ys[keep] + y0, xs[keep] + x0), gx=gx,
+                 gy=gy, ref=ref, origin=np.array([x0, y0], float))
+
+
+def _loaded_feet(band: _Band, pix: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each band pixel's nearest segment and foot on the loaded centreline ``pix`` (R, M, 2),
+    ``D`` (R M, 2) the nodes' displacement from the reference [px].
+
+    The warp maps a loaded pixel back through the displacement of the rod point it shows:
+    the loaded centreline's nearest, not the reference's. The two differ by the
+    displacement's component along the rod, and the displacement changes along the rod, so
+    the reference's foot misplaces the warp by about the rod's image rotation times that
+    component: an error that grows with the square of the load."""
+    lengths = np.linalg.norm(np.diff(pix, axis=1), axis=-1)[band.seg_ok]
+    moved = float(np.max(np.abs(D))) if D.size else 0.0
+    span = int(min(MAX_SEGMENT_SEARCH, math.ceil(moved / max(float(lengths.min()), 0.05)) + 2))
+    seg, t, _ = nearest_segments(band.xy, band.seg, pix, band.seg_ok, span)
+    return seg, t
 
 
 def refine_force(
@@ -227,6 +250,7 @@ def refine_force(
     converged = False
     dD_fixed = None
     dus: dict[int, np.ndarray] = {}
+    feet: dict[int, tuple] = {}  # per camera, the band's (segment, t) on the loaded rods and the nodes' D then
     for it in range(iterations + 1):
         # chord Gauss-Newton: the displacement field's Jacobian of the first iterate is kept
         mv = geo.evaluate(config, params, x, obs, initial=last, jacobian=dD_fixed is None, sampling=sampling)
@@ -242,16 +266,19 @@ def refine_force(
             D = np.ascontiguousarray((mv.pix[ci] - mv_ref.pix[ci]).reshape(-1, 2))
             if dD_fixed is None:
                 dus[ci] = np.ascontiguousarray(mv.dpix[ci].reshape(-1, 2, x.size))
+            if ci not in feet or np.max(np.abs(D - feet[ci][2])) > FEET_REFRESH_PX:
+                feet[ci] = (*_loaded_feet(band, mv.pix[ci], D), D)
+            seg, t, _ = feet[ci]
             e = np.empty(band.t.size)
             Jc = np.empty((band.t.size, x.size))
             if light and it < light_steps:  # the light map, at the start and after the first step
-                _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
+                _residuals(band.xy, seg, t, M, D, dus[ci], band.ref, band.gx, band.gy,
                            band.origin, raw[ci], e, Jc)
                 observed[ci] = _map_light(raw[ci], raw[ci] - e, lbasis[ci], huber_sigmas, light_maps, ci)
                 # the Jacobian is the reference's alone: only the residual changes with the map
                 e += observed[ci] - raw[ci]
             else:
-                _residuals(band.xy, band.seg, band.t, M, D, dus[ci], band.ref, band.gx, band.gy,
+                _residuals(band.xy, seg, t, M, D, dus[ci], band.ref, band.gx, band.gy,
                            band.origin, observed[ci], e, Jc)
             es.append(e)
             Js.append(Jc)
@@ -307,16 +334,16 @@ def refine_force(
             unit[:, 0, 0] = unit[:, 1, 1] = 1.0
             e_c = np.empty(band.t.size)
             grad = np.empty((band.t.size, 2))  # grad I_ref at the warped pixels
-            _residuals(band.xy, band.seg, band.t, M, D, unit, band.ref, band.gx, band.gy, band.origin, observed[ci],
-                       e_c, grad)
+            seg, t, _ = feet[ci]
+            _residuals(band.xy, seg, t, M, D, unit, band.ref, band.gx, band.gy, band.origin, observed[ci], e_c, grad)
             Jc = Jw[start:start + band.t.size]
             start += band.t.size
-            i0 = (band.seg // (M - 1)) * M + band.seg % (M - 1)
+            i0 = (seg // (M - 1)) * M + seg % (M - 1)
             dD = shifts[ci]  # (nodes, 2, P)
             for axis in (0, 1):
                 wa = Jc * grad[:, axis:axis + 1]  # (K, n)
-                A = np.stack([np.bincount(i0, wa[:, j] * (1.0 - band.t), minlength=n_nodes)
-                              + np.bincount(i0 + 1, wa[:, j] * band.t, minlength=n_nodes)
+                A = np.stack([np.bincount(i0, wa[:, j] * (1.0 - t), minlength=n_nodes)
+                              + np.bincount(i0 + 1, wa[:, j] * t, minlength=n_nodes)
                               for j in range(wa.shape[1])], axis=1)  # (nodes, n)
                 B = B + A.T @ dD[:, axis, :]
         gain = Hinv @ B

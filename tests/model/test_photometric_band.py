@@ -113,3 +113,45 @@ def test_the_band_finds_a_rods_shift_across_it():
     rng = np.random.default_rng(3)
     pix, ref, loaded = _scene(0.6, 0.0, rng)
     assert abs(_fit_shift(_band(pix, ref), pix, loaded) - 0.6) < 0.03
+
+
+def _render(pix: np.ndarray, bg: np.ndarray) -> np.ndarray:
+    """A bright rod 3 px wide along ``pix`` (1, n, 2) over ``bg``, blurred by the optics."""
+    cover = np.zeros((H * 8, W * 8), np.uint8)
+    cv2.polylines(cover, [np.round(pix[0] * 8 * 16).astype(np.int32)], False, 255, 3 * 8, cv2.LINE_8, 4)
+    a = cv2.resize(cover.astype(np.float64) / 255.0, (W, H), interpolation=cv2.INTER_AREA)
+    return cv2.GaussianBlur((1.0 - a) * bg + a * 150.0, (0, 0), 0.8)
+
+
+def _fit_scale(band, pix, D_true, loaded, *, loaded_feet: bool) -> float:
+    """Gauss-Newton on ``a`` in the displacement field ``a D_true``, the band's feet on the
+    loaded centreline (``pix + a D_true``) or kept on the reference's."""
+    M = pix.shape[1]
+    D_flat = D_true.reshape(-1, 2)
+    dD = np.ascontiguousarray(D_flat[:, :, None])
+    observed = loaded[band.yx]
+    a = 0.9
+    for _ in range(15):
+        D = np.ascontiguousarray(a * D_flat)
+        seg, t = ph._loaded_feet(band, pix + a * D_true, D) if loaded_feet else (band.seg, band.t)
+        e, J = np.empty(band.t.size), np.empty((band.t.size, 1))
+        ph._residuals(band.xy, seg, t, M, D, dD, band.ref, band.gx, band.gy, band.origin, observed, e, J)
+        a -= float(J[:, 0] @ e) / float(J[:, 0] @ J[:, 0])
+    return a
+
+
+def test_the_warp_follows_the_rod_point_each_loaded_pixel_shows():
+    """A displacement that slides along the rod and turns it (as a load does): each loaded
+    pixel is mapped back through the displacement of the loaded rod's nearest point. Through
+    the reference's nearest point instead, the warp is off by the rod's turn times the slide,
+    and the load is read a few per cent wrong."""
+    bg = np.full((H, W), 30.0)
+    pix = _polyline()
+    s = np.linspace(0.0, 1.0, pix.shape[1])[None, :, None]
+    D_true = s * np.array([5.0, 4.0])  # 0 at the clamp, (5, 4) px at the tip: a slide and a turn
+    ref, loaded = _render(pix, bg), _render(pix + D_true, bg)
+    band = _band(pix, ref)
+    followed = _fit_scale(band, pix, D_true, loaded, loaded_feet=True)
+    kept = _fit_scale(band, pix, D_true, loaded, loaded_feet=False)
+    assert abs(followed - 1.0) < 0.01  # (this crop's rod, 3 px wide, is read to 1 % when it only moves across)
+    assert abs(kept - 1.0) > 0.02  # the reference's feet: the error the loaded ones remove
