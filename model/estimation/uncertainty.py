@@ -62,13 +62,15 @@ camera poses take it up at its poses, and an absolute estimate's joints or force
 
 TARED_FORCE_BIAS_SD = (0.002, 0.001)
 """Standard deviations of a tared 3-D force's error that no parameter explains, relative to
-|f|: along the force and across it (per component). What the tared estimate leaves at the
-exact model on the twin (truth = nominal, seeds 100 to 109, one pose each in [10, 50] deg):
-hanging 0.09 to 0.4 N, along the force -0.45 to +0.55 % (0.35 % RMS, less around its mean,
-which an EI calibration takes up at its own poses), across it 0.1 % RMS; an oblique 0.3 N
-pull 0.65 % and 0.3 % (covered less). The image formation's (shading, blur, the rendered
-segments) on the load's displacement, pose by pose. The values are set on the twin
-benchmark's hanging loads (``trirod bench estimation --case coverage``, 16 seeds)."""
+|f|: along the force and across it (per component). Set first on what the tared estimate left
+at the exact model on the twin (0.35 % RMS along the force, 0.1 % across), most of which was
+the warp's misplaced feet (:func:`.photometric._loaded_feet`): with them fixed, the clean
+twin's pairs of the lab benchmark leave 0.12 % RMS along the force on the paper's cameras
+(0.08 % across). Kept for what a lab's images leave beyond the pixel model: the light's
+change between the reference and the measurement, the shading of a bent rod, the clutter
+under the band (the lab scenes: 0.50 % RMS along, 0.21 % across on the paper's cameras;
+their fz bands hold 97 % with it). On clean images the bands over-cover (``trirod bench
+estimation --case coverage``: rms z 0.70)."""
 TARED_FZ_BIAS_SD = 0.004
 """The same for fz estimated alone, relative to |fz|: 0.35 % RMS at the exact model, and an
 EI calibration (from 3-D estimates) takes up the 3-D estimate's mean, not this one's (after
@@ -89,8 +91,9 @@ def tared_force_bias(force: np.ndarray, *, z_only: bool = False, rod_width_px: f
     rod's image by a fraction of a pixel, and the load's displacement in pixels shrinks with
     the cameras' resolution, so the relative floor grows as ``BIAS_ROD_WIDTH_PX /
     rod_width_px`` on coarser cameras (never below the measured one). On the lab benchmark's
-    clean webcam scenes (rods 2.6 to 4.4 px wide) the tared forces' error along the force
-    was 0.88 % RMS, against 0.47 % with the paper's cameras."""
+    scenes (the webcams' rods 2.6 to 4.4 px wide) the tared forces' error along the force is
+    0.82 % RMS on the webcams, against 0.50 % with the paper's cameras (their clean pairs:
+    0.52 % and 0.12 %)."""
     f = np.asarray(force, float)
     scale = 1.0 if rod_width_px is None else max(1.0, BIAS_ROD_WIDTH_PX / max(float(rod_width_px), 1e-3))
     if z_only:
