@@ -16,6 +16,8 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import Field, FiniteFloat, StrictBool, StrictInt, StrictStr, TypeAdapter
 
+from model.teleop import DEFAULT_LEAD_S, MAX_LEAD_S
+
 from .common import Public, Strict, Vec3
 
 SessionRole = Literal["master", "dashboard"]
@@ -48,6 +50,9 @@ class MappingSettings(Strict):
     workspace_hi_m: _Position = Field(default_factory=lambda: [0.05, 0.05, 0.05])
     max_speed_m_s: Annotated[float, Field(gt=0.0, le=0.2)] = 0.08
     """The sphere's target moves at most this fast [m/s]."""
+    lead_s: Annotated[float, Field(ge=0.0, le=MAX_LEAD_S)] = DEFAULT_LEAD_S
+    """The handle is led by its velocity over this long plus its sample's age [s]: the servos'
+    lag (0: no lead beyond the sample's age; docs/teleop.md)."""
     passivity: StrictBool = True
     """The server's guard: the force fades out while the channel produces energy (the observer
     runs either way; the damper is the master's own, at its rate: docs/teleop.md)."""
@@ -130,6 +135,7 @@ class MappingPublic(Public):
     workspace_lo_m: Vec3
     workspace_hi_m: Vec3
     max_speed_m_s: float
+    lead_s: float
     passivity: bool
 
 

@@ -35,7 +35,7 @@ from app.contracts.teleop import (
     TeleopStatus,
 )
 from model.errors import InvalidRequest
-from model.teleop import PassivityOptions, TeleopMapping, held_work, workspace_corners
+from model.teleop import PassivityOptions, TeleopMapping, handle_velocity, held_work, workspace_corners
 
 from .hub import Hub
 from .motion import MotionService, Refused
@@ -54,6 +54,8 @@ PART_PERIOD_S = 0.1
 RETRY_OPEN_S = 0.5
 """A refused stream is asked for again, on the master's next engagement, at most this often [s]."""
 SERVICE_TIMEOUT_S = 3.0
+VELOCITY_SAMPLES = 64
+"""Samples kept for the handle's velocity (its window, ``model.teleop.lead``, holds 20 at 1 kHz)."""
 
 
 def mapping_of(settings: MappingSettings) -> SessionMapping:
@@ -61,7 +63,7 @@ def mapping_of(settings: MappingSettings) -> SessionMapping:
     m = TeleopMapping.make(scale=settings.scale, rotation_vector=settings.rotation_vector_rad,
                            force_scale=settings.force_scale, force_limit=settings.force_limit_n,
                            workspace_lo=settings.workspace_lo_m, workspace_hi=settings.workspace_hi_m,
-                           max_speed=settings.max_speed_m_s)
+                           max_speed=settings.max_speed_m_s, lead_s=settings.lead_s)
     return SessionMapping(m, settings.passivity)
 
 
@@ -71,7 +73,7 @@ def mapping_public(sm: SessionMapping) -> MappingPublic:
                          force_scale=m.force_scale, force_limit_n=m.force_limit,
                          workspace_lo_m=[float(x) for x in m.workspace_lo],
                          workspace_hi_m=[float(x) for x in m.workspace_hi], max_speed_m_s=m.max_speed,
-                         passivity=sm.passivity)
+                         lead_s=m.lead_s, passivity=sm.passivity)
 
 
 class Outbox:
@@ -134,10 +136,22 @@ class Session:
     """The latest sample reported its work."""
     force_sent: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """The force of the latest force message sent to this session (master frame) [N]."""
+    recent: deque = field(default_factory=lambda: deque(maxlen=VELOCITY_SAMPLES))
+    """The holder's last samples' (master time [s], position [m]), for the handle's velocity
+    (the event loop only)."""
 
     def __post_init__(self) -> None:
         if self.stats is None:
             self.stats = LinkStats(self.id)
+
+    def velocity_after(self, t: float, x: np.ndarray) -> np.ndarray:
+        """The handle's velocity [m/s] with the sample at ``t`` [s, the master's clock], ``x`` [m]
+        added to the history (a clock that went back, a master restarted, starts it again)."""
+        if self.recent and t <= self.recent[-1][0]:
+            self.recent.clear()
+        self.recent.append((float(t), np.asarray(x, dtype=float)))
+        ts, xs = zip(*self.recent)
+        return handle_velocity(np.array(ts), np.array(xs))
 
 
 class TeleopService:
@@ -214,7 +228,7 @@ class TeleopService:
         elif prev is not None:
             session.work_total += held_work(session.force_sent, x - prev.x)  # as if held since the last sample
         session.work_reported = msg.work_j is not None
-        session.latest = Sample(msg.seq, msg.t, x, msg.enable, msg.clutch, t_recv)
+        session.latest = Sample(msg.seq, msg.t, x, msg.enable, msg.clutch, t_recv, session.velocity_after(msg.t, x))
         commanding = msg.enable and not msg.clutch
         rising = commanding and not session.commanding
         session.commanding = commanding

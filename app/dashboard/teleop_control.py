@@ -23,7 +23,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -39,6 +39,7 @@ from model.teleop import (
     force_to_master,
     generated,
     guard_gain,
+    led,
     observe,
     offset_for,
     saturate,
@@ -60,6 +61,8 @@ again once the joints moved this far from where it last held (convergence and st
 0.5 mm step); as the servo layer's own check (``hardware.ModelSafeRegion``)."""
 
 
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
 _WITH_STABILITY = IKOptions()
 _WITHOUT_STABILITY = IKOptions(check_stability=False)
 _kernels_loaded = threading.Event()
@@ -96,6 +99,8 @@ class Sample:
     clutch: bool
     t_recv: float
     """Server monotonic time of its receipt [s]."""
+    v: np.ndarray = field(default_factory=lambda: _ZERO3)
+    """The handle's velocity then, master frame [m/s] (``model.teleop.handle_velocity``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,13 +164,14 @@ class TeleopController:
             self._backlog.clear()
             return False
         sm: SessionMapping = self.session.mapping
+        x = led(s.x, s.v, sm.mapping.lead_s, now - s.t_recv)  # the handle when the servos get there
         if not self._engaged or sm is not self._mapping_used:
-            if not self._anchor(config, s, sm, q_setpoint, now):
+            if not self._anchor(config, x, sm, q_setpoint, now):
                 return False
         if s is not self._used:
             self._used = s
             self.session.stats.on_used()
-        self._plan_towards(config, target_of(sm.mapping, self._offset, s.x), sm.mapping.max_speed, now)
+        self._plan_towards(config, target_of(sm.mapping, self._offset, x), sm.mapping.max_speed, now)
         return True
 
     def step(self, q_setpoint: np.ndarray, max_step: float) -> np.ndarray | None:
@@ -182,8 +188,9 @@ class TeleopController:
         """The motion service calls this controller (the stream is open)."""
         return self._streaming
 
-    def _anchor(self, config: RobotConfig, s: Sample, sm: SessionMapping, q_setpoint: np.ndarray, now: float) -> bool:
-        """Map the handle's present position onto where the robot holds (engagement, clutch
+    def _anchor(self, config: RobotConfig, x: np.ndarray, sm: SessionMapping, q_setpoint: np.ndarray,
+                now: float) -> bool:
+        """Map the handle's (led) position ``x`` onto where the robot holds (engagement, clutch
         release, a new mapping): the robot does not move when the master engages."""
         if not self._engaged or self._target is None:
             warm = self._start.equilibrium if isinstance(self._start, IKResult) else self._start
@@ -198,7 +205,7 @@ class TeleopController:
             self._start, self._target = eq, np.array(eq.platform_position)
             self._backlog.clear()
             self._engagements += 1
-        self._offset = offset_for(sm.mapping, s.x, self._target)
+        self._offset = offset_for(sm.mapping, x, self._target)
         self._mapping_used, self._engaged, self._t_target = sm, True, now
         return True
 

@@ -6,11 +6,16 @@ into sphere targets and the sphere's force into the force the handle renders;
 observer and controller on that force, run by a master at its own rate, on the one energy
 :func:`held_work` (the work of the force held over the master's period); :func:`observe`,
 :func:`active`, :func:`guard_gain` and :func:`generated` are the server's observer and guard of the same energy; :func:`fade` ramps the force
-in and out.
+in and out; :func:`handle_velocity` and :func:`led` carry the handle ahead over the position
+channel's lag (:mod:`.lead`).
 """
 
 from .fade import FADE_S as FADE_S
 from .fade import fade as fade
+from .lead import DEFAULT_LEAD_S as DEFAULT_LEAD_S
+from .lead import MAX_LEAD_S as MAX_LEAD_S
+from .lead import handle_velocity as handle_velocity
+from .lead import led as led
 from .mapping import TeleopMapping as TeleopMapping
 from .mapping import force_to_master as force_to_master
 from .mapping import offset_for as offset_for

@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..errors import InvalidRequest
+from .lead import DEFAULT_LEAD_S, MAX_LEAD_S
 
 MAX_SCALE = 10.0
 """Largest position scale accepted (robot metres per master metre)."""
@@ -65,19 +66,24 @@ class TeleopMapping:
     workspace_hi: np.ndarray = field(default_factory=lambda: _ro(np.full(3, 0.05)))
     max_speed: float = 0.08
     """The sphere's target moves at most this fast [m/s] (a faster hand is followed late)."""
+    lead_s: float = DEFAULT_LEAD_S
+    """The handle is led by its velocity over this long plus its sample's age [s] (the servos'
+    lag: :mod:`.lead`); 0: the newest sample as it is, aged."""
 
     @classmethod
     def make(cls, *, scale: float = 1.0, rotation_vector: object = (0.0, 0.0, 0.0), force_scale: float = 1.0,
              force_limit: float = 3.0, workspace_lo: object = (-0.05, -0.05, -0.05),
-             workspace_hi: object = (0.05, 0.05, 0.05), max_speed: float = 0.08) -> TeleopMapping:
+             workspace_hi: object = (0.05, 0.05, 0.05), max_speed: float = 0.08,
+             lead_s: float = DEFAULT_LEAD_S) -> TeleopMapping:
         """A checked mapping; ``rotation_vector`` [rad] turns the master's frame into the world's.
         :class:`InvalidRequest` names the first bad field."""
         for name, value, lo, hi in (("scale", scale, 0.0, MAX_SCALE), ("force_scale", force_scale, 0.0, MAX_FORCE_SCALE),
                                     ("force_limit", force_limit, 0.0, MAX_FORCE_LIMIT_N),
-                                    ("max_speed", max_speed, 0.0, MAX_TARGET_SPEED)):
+                                    ("max_speed", max_speed, 0.0, MAX_TARGET_SPEED),
+                                    ("lead_s", lead_s, 0.0, MAX_LEAD_S)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise InvalidRequest(f"{name}: expected a number, got {value!r}")
-            strict_lo = name != "force_scale"  # a force scale of 0 renders nothing (position only)
+            strict_lo = name not in ("force_scale", "lead_s")  # 0: no force rendered (position only); no lead
             if (value <= lo if strict_lo else value < lo) or value > hi:
                 raise InvalidRequest(f"{name}: expected a number in {'(' if strict_lo else '['}{lo:g}, {hi:g}], "
                                      f"got {value!r}")
@@ -88,7 +94,8 @@ class TeleopMapping:
         if np.any(hi3 - lo3 > 2.0):
             raise InvalidRequest("workspace_hi: the master's box is at most 2 m along each axis")
         R = Rotation.from_rotvec(rv).as_matrix()
-        return cls(float(scale), _ro(R), float(force_scale), float(force_limit), _ro(lo3), _ro(hi3), float(max_speed))
+        return cls(float(scale), _ro(R), float(force_scale), float(force_limit), _ro(lo3), _ro(hi3), float(max_speed),
+                   float(lead_s))
 
     @property
     def rotation_vector(self) -> np.ndarray:

@@ -20,6 +20,8 @@ from model.teleop import (
     TeleopMapping,
     fade,
     force_to_master,
+    handle_velocity,
+    led,
     active,
     generated,
     held_work,
@@ -92,6 +94,8 @@ def test_the_masters_box_maps_into_the_world():
     ("force_limit", {"force_limit": 50.0}, "force_limit"),
     ("rotation_vector", {"rotation_vector": (0.0, math.nan, 0.0)}, "rotation_vector"),
     ("workspace_hi", {"workspace_hi": (-0.1, 0.05, 0.05)}, "workspace_hi: every component"),
+    ("lead_s", {"lead_s": -0.01}, "lead_s: expected a number in [0, 0.1]"),
+    ("lead_s", {"lead_s": 0.5}, "lead_s"),
 ])
 def test_a_bad_mapping_is_refused_naming_its_field(field, kwargs, text):
     with pytest.raises(InvalidRequest, match=field) as info:
@@ -286,3 +290,37 @@ def test_the_guards_gain_follows_the_energy_produced():
     e = np.linspace(-th, 0.0, 101)
     g = [guard_gain(x, opts) for x in e]
     assert all(a <= b for a, b in zip(g, g[1:]))  # more energy produced, never more force
+
+
+def test_the_handles_velocity_is_the_slope_of_its_last_samples():
+    rng = np.random.default_rng(2)
+    t = np.cumsum(rng.uniform(0.0008, 0.0012, 60))  # a 1 kHz master's jittered clock
+    v = np.array([0.03, -0.01, 0.02])
+    x = np.array([0.01, 0.0, -0.02]) + np.outer(t, v)
+    assert np.allclose(handle_velocity(t, x), v, atol=1e-12)  # exact on a straight line
+    # only the window counts: a hand that turned 25 ms ago has its new velocity
+    x_turn = np.where((t < t[-1] - 0.025)[:, None], x, x[t < t[-1] - 0.025][-1] + np.outer(t - (t[-1] - 0.025), -v))
+    assert np.allclose(handle_velocity(t, x_turn), -v, atol=1e-12)
+    # a quantised position's noise (1 um) averages out over 20 samples: within a few mm/s
+    noisy = np.round(x / 1e-6) * 1e-6
+    assert np.allclose(handle_velocity(t, noisy), v, atol=3e-3)
+
+
+def test_a_handle_with_too_few_recent_samples_has_no_velocity():
+    assert np.array_equal(handle_velocity([], np.zeros((0, 3))), np.zeros(3))
+    assert np.array_equal(handle_velocity([1.0, 1.001], [[0, 0, 0], [0.001, 0, 0]]), np.zeros(3))
+    # a master that resumes after a silence: its samples before it are out of the window
+    t = [0.0, 0.001, 0.002, 0.5, 0.501]
+    x = [[0, 0, 0], [0, 0, 0], [0, 0, 0], [0.01, 0, 0], [0.0101, 0, 0]]
+    assert np.array_equal(handle_velocity(t, x), np.zeros(3))
+
+
+def test_the_lead_carries_the_handle_ahead_by_its_velocity_and_no_further_than_its_bound():
+    x, v = np.array([0.01, 0.02, 0.0]), np.array([0.05, 0.0, 0.0])
+    assert np.allclose(led(x, v, 0.02), [0.011, 0.02, 0.0])
+    assert np.array_equal(led(x, v, 0.0), x)
+    fast = np.array([0.3, 0.4, 0.0])  # 0.5 m/s for 20 ms: 10 mm, held at the bound (2 mm)
+    assert np.allclose(led(x, fast, 0.02), x + [0.0012, 0.0016, 0.0])
+    # the sample's age adds to the lead, up to 20 ms: a silent master is not dead-reckoned
+    assert np.allclose(led(x, v, 0.02, 0.005), [0.01125, 0.02, 0.0])
+    assert np.allclose(led(x, v, 0.02, 0.5), led(x, v, 0.02, 0.02))

@@ -39,15 +39,16 @@ class Rig:
         self.silent = False
         """The master stops sending (its last sample ages)."""
 
-    def hand(self, x, *, enable: bool = True, clutch: bool = False) -> None:
-        """Where the handle is from now on (a sample every period, as a master streams them)."""
-        self._hand = (np.asarray(x, dtype=float), enable, clutch)
+    def hand(self, x, *, enable: bool = True, clutch: bool = False, v=(0.0, 0.0, 0.0)) -> None:
+        """Where the handle is from now on (a sample every period, as a master streams them),
+        moving at ``v`` [m/s] if given (each period's sample then ``v`` further on)."""
+        self._hand = (np.asarray(x, dtype=float), enable, clutch, np.asarray(v, dtype=float), self.now)
         self._sample()
 
     def _sample(self) -> None:
         self.seq += 1
-        x, enable, clutch = self._hand
-        self.session.latest = Sample(self.seq, self.now, x, enable, clutch, self.now)
+        x, enable, clutch, v, t0 = self._hand
+        self.session.latest = Sample(self.seq, self.now, x + v * (self.now - t0), enable, clutch, self.now, v)
 
     def period(self, fused=None):
         """One control period: the setpoint (sent and reached), then the force message."""
@@ -96,6 +97,22 @@ def test_the_sphere_follows_the_handle_within_the_step_bound():
     assert np.allclose(rig.sphere() - p0, [0.002, 0.0, -0.001], atol=1e-6)
     steps = np.abs(np.diff(np.array(rig.sent), axis=0)).max(axis=1)
     assert steps.max() <= MAX_STEP * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("lead_s", [0.0, 0.015, 0.04])
+def test_a_moving_handle_is_led_by_its_velocity_over_the_lead(lead_s):
+    """The target is where the handle will be when the servos get there: its velocity times
+    the mapping's lead (plus the sample's age, none here) ahead of the handle."""
+    rig = Rig(mapping=TeleopMapping.make(lead_s=lead_s))
+    p0 = rig.sphere()
+    rig.hand([0.0, 0.0, 0.0])
+    rig.period()  # engaged at rest: the robot does not move
+    v = np.array([0.02, -0.01, 0.0])
+    rig.hand([0.0, 0.0, 0.0], v=v)
+    for _ in range(30):
+        _, out = rig.period()
+    x_now = v * (PERIOD * 30)
+    assert np.allclose(np.asarray(out.target_m) - p0, x_now + v * lead_s, atol=1e-9)
 
 
 def test_the_clutch_recentres_the_handle_without_moving_the_robot():
@@ -209,3 +226,14 @@ def test_the_server_guard_lowers_the_force_with_the_energy_the_channel_produced(
     for _ in range(int(FADE_S / PERIOD) + 1):
         _, out = rig.period(load)
     assert out.passivity.guard == 1.0 and out.force_n[0] == pytest.approx(0.3)
+
+
+def test_a_sessions_samples_give_the_handles_velocity_and_a_restarted_clock_starts_again():
+    session = Session("t2", "127.0.0.1:5001", None)  # type: ignore[arg-type]
+    v = np.array([0.01, 0.0, -0.02])
+    for k in range(30):  # 1 kHz
+        out = session.velocity_after(5.0 + 0.001 * k, 0.001 * k * v)
+    assert np.allclose(out, v, atol=1e-9)
+    # the master restarted: its clock is back at 0, the old samples are not its motion
+    assert np.array_equal(session.velocity_after(0.0, np.zeros(3)), np.zeros(3))
+    assert np.array_equal(session.velocity_after(0.001, np.array([0.5, 0.0, 0.0])), np.zeros(3))
