@@ -13,9 +13,10 @@ its 1 ms steps when this process runs late, as a real device's real-time loop do
   against the handle's mapped position, both as displacements from where the master engaged
   (the model's static mismatch with the twin is the same at both ends and cancels); raw (at the
   same instant) and with the pure delay that fits best removed (a delay is the price of any
-  link; the issue's 0.5 mm is a shape error). Baseline in the same run: the same sinusoid
-  along x sent as joint goals through ``PUT /api/joints`` (the queue of goals the stream
-  replaces), inverse kinematics in the client.
+  link; the issue's 0.5 mm is a shape error). Baselines in the same run: the sinusoid along x
+  without the handle's lead (``lead_s`` 0: the newest sample, led by its age alone), and sent
+  as joint goals through ``PUT /api/joints`` (the queue of goals the stream replaces), inverse
+  kinematics in the client.
 - ``steps``: 3 mm steps of the handle; rise time, settled error.
 - ``hung_load``: the handle held still at the home pose, the unloaded reference set there, a
   tared force tracking run on (vision at camera rate, fused), then loads of 0.1, 0.3, 0.5 N hung
@@ -355,9 +356,10 @@ def case_sinusoid(server: ServeProcess, truth: Truth, quick: bool) -> dict[str, 
     out: dict[str, Any] = {}
     A, f = 0.010, 1.0
     cycles = 3 if quick else 5
-    for axis, name in enumerate("xyz"):
+    runs = [(axis, name, None) for axis, name in enumerate("xyz")] + [(0, "no_lead_baseline_x", {"lead_s": 0.0})]
+    for axis, name, mapping in runs:
         _home(server)
-        master, _ = _engaged_master(server)
+        master, _ = _engaged_master(server, mapping)
         t_engage = time.monotonic()
         e = np.eye(3)[axis]
         ramp = 1.0 / f  # the amplitude grows over the first period (no velocity step at the start)
