@@ -307,7 +307,7 @@ def tracking_figures(master: Master, truth: Truth, t_engage: float, t_from: floa
         return np.linalg.norm((p_true - base_true) - (d - base_des), axis=1)[win]
 
     raw = errors(0.0)
-    lags = np.arange(0.0, 0.0801, 0.001)
+    lags = np.arange(-0.04, 0.0801, 0.001)  # a lead may overshoot: the best delay may be negative
     rms = [float(np.sqrt(np.mean(errors(L) ** 2))) for L in lags]
     best = float(lags[int(np.argmin(rms))])
     aligned = errors(best)
