@@ -54,7 +54,7 @@ PART_PERIOD_S = 0.1
 RETRY_OPEN_S = 0.5
 """A refused stream is asked for again, on the master's next engagement, at most this often [s]."""
 SERVICE_TIMEOUT_S = 3.0
-VELOCITY_SAMPLES = 64
+VELOCITY_SAMPLES = 48
 """Samples kept for the handle's velocity (its window, ``model.teleop.lead``, holds 20 at 1 kHz)."""
 
 
@@ -136,9 +136,12 @@ class Session:
     """The latest sample reported its work."""
     force_sent: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """The force of the latest force message sent to this session (master frame) [N]."""
-    recent: deque = field(default_factory=lambda: deque(maxlen=VELOCITY_SAMPLES))
-    """The holder's last samples' (master time [s], position [m]), for the handle's velocity
-    (the event loop only)."""
+    recent_t: np.ndarray = field(default_factory=lambda: np.empty(VELOCITY_SAMPLES))
+    """The holder's last samples' master times [s], oldest first (``recent_n`` of them), for
+    the handle's velocity (the event loop only)."""
+    recent_x: np.ndarray = field(default_factory=lambda: np.empty((VELOCITY_SAMPLES, 3)))
+    """Their positions [m]."""
+    recent_n: int = 0
 
     def __post_init__(self) -> None:
         if self.stats is None:
@@ -147,11 +150,17 @@ class Session:
     def velocity_after(self, t: float, x: np.ndarray) -> np.ndarray:
         """The handle's velocity [m/s] with the sample at ``t`` [s, the master's clock], ``x`` [m]
         added to the history (a clock that went back, a master restarted, starts it again)."""
-        if self.recent and t <= self.recent[-1][0]:
-            self.recent.clear()
-        self.recent.append((float(t), np.asarray(x, dtype=float)))
-        ts, xs = zip(*self.recent)
-        return handle_velocity(np.array(ts), np.array(xs))
+        n = self.recent_n
+        if n and t <= self.recent_t[n - 1]:
+            n = 0
+        if n == VELOCITY_SAMPLES:  # full: keep the newer half (24 samples: the window holds 20 at 1 kHz)
+            half = VELOCITY_SAMPLES // 2
+            self.recent_t[:half] = self.recent_t[half:]
+            self.recent_x[:half] = self.recent_x[half:]
+            n = half
+        self.recent_t[n], self.recent_x[n] = t, x
+        self.recent_n = n + 1
+        return handle_velocity(self.recent_t[:n + 1], self.recent_x[:n + 1])
 
 
 class TeleopService:

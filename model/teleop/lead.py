@@ -12,8 +12,9 @@ passivity controller.
 
 Bounded so that a fast or jerky hand cannot throw the target: the lead is at most
 :data:`MAX_LEAD_M` of the handle's motion, and a velocity needs at least
-:data:`MIN_VELOCITY_SAMPLES` samples within :data:`VELOCITY_WINDOW_S` (a master that
-resumes after a silence starts unled). The target still moves at most the mapping's
+:data:`MIN_VELOCITY_SAMPLES` samples within :data:`VELOCITY_WINDOW_S`, or spanning at most
+:data:`MAX_VELOCITY_SPAN_S` for a slower master (a master that resumes after a silence
+starts unled). The target still moves at most the mapping's
 ``max_speed`` and every step of it is checked by the safety rule.
 """
 
@@ -25,7 +26,11 @@ VELOCITY_WINDOW_S = 0.02
 """The handle's velocity is fitted over its samples of the last this long [s] (20 at 1 kHz:
 a quantised position's noise averaged, the sinusoid's curvature within 0.1 % of its speed)."""
 MIN_VELOCITY_SAMPLES = 3
-"""Fewer samples in the window give no velocity (zero: no lead)."""
+"""Fewer samples than this give no velocity (zero: no lead)."""
+MAX_VELOCITY_SPAN_S = 0.05
+"""A slower master's last :data:`MIN_VELOCITY_SAMPLES` samples count when the window holds
+fewer, if they span at most this [s] (a 100 Hz master's three span 20 ms; a master that
+resumes after a silence has none)."""
 DEFAULT_LEAD_S = 0.02
 """The servos' lag behind a goal stream at 100 Hz on the twin [s] (the pure delay that fits
 the sphere's motion best, less the sample's age: ``trirod bench teleop``, docs/teleop.md)."""
@@ -41,15 +46,16 @@ followed, not overshot by more than this."""
 
 def handle_velocity(t: np.ndarray, x: np.ndarray, *, window_s: float = VELOCITY_WINDOW_S) -> np.ndarray:
     """The handle's velocity [m/s] (3,): the least-squares slope of its positions ``x`` (n, 3)
-    [m] against their times ``t`` (n,) [s, ascending] within ``window_s`` of the newest; zero
-    with fewer than :data:`MIN_VELOCITY_SAMPLES` there or no spread of times."""
+    [m] against their times ``t`` (n,) [s, ascending] within ``window_s`` of the newest (at
+    least the last :data:`MIN_VELOCITY_SAMPLES`, if they span at most
+    :data:`MAX_VELOCITY_SPAN_S`); zero with fewer samples or no spread of times."""
     t = np.asarray(t, dtype=float)
     x = np.asarray(x, dtype=float).reshape(-1, 3)
-    if t.size == 0:
-        return np.zeros(3)
-    keep = t >= t[-1] - window_s
-    t, x = t[keep], x[keep]
     if t.size < MIN_VELOCITY_SAMPLES:
+        return np.zeros(3)
+    first = min(int(np.searchsorted(t, t[-1] - window_s)), t.size - MIN_VELOCITY_SAMPLES)
+    t, x = t[first:], x[first:]
+    if t[-1] - t[0] > max(window_s, MAX_VELOCITY_SPAN_S):
         return np.zeros(3)
     dt = t - t.mean()
     den = float(dt @ dt)

@@ -315,6 +315,14 @@ def test_a_handle_with_too_few_recent_samples_has_no_velocity():
     assert np.array_equal(handle_velocity(t, x), np.zeros(3))
 
 
+def test_a_slower_masters_last_three_samples_give_its_velocity():
+    t = np.arange(6) * 0.01  # 100 Hz: two samples in a 20 ms window, three span 20 ms
+    v = np.array([0.02, 0.0, -0.01])
+    assert np.allclose(handle_velocity(t, np.outer(t, v)), v, atol=1e-12)
+    slow = np.arange(4) * 0.04  # 25 Hz: three span 80 ms, too old to lead by
+    assert np.array_equal(handle_velocity(slow, np.outer(slow, v)), np.zeros(3))
+
+
 def test_the_lead_carries_the_handle_ahead_by_its_velocity_and_no_further_than_its_bound():
     x, v = np.array([0.01, 0.02, 0.0]), np.array([0.05, 0.0, 0.0])
     assert np.allclose(led(x, v, 0.02), [0.011, 0.02, 0.0])

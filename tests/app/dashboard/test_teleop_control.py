@@ -231,9 +231,10 @@ def test_the_server_guard_lowers_the_force_with_the_energy_the_channel_produced(
 def test_a_sessions_samples_give_the_handles_velocity_and_a_restarted_clock_starts_again():
     session = Session("t2", "127.0.0.1:5001", None)  # type: ignore[arg-type]
     v = np.array([0.01, 0.0, -0.02])
-    for k in range(30):  # 1 kHz
+    for k in range(300):  # 1 kHz, past the history's length (it keeps its newer half when full)
         out = session.velocity_after(5.0 + 0.001 * k, 0.001 * k * v)
-    assert np.allclose(out, v, atol=1e-9)
+        if k >= 2:
+            assert np.allclose(out, v, atol=1e-9)
     # the master restarted: its clock is back at 0, the old samples are not its motion
     assert np.array_equal(session.velocity_after(0.0, np.zeros(3)), np.zeros(3))
     assert np.array_equal(session.velocity_after(0.001, np.array([0.5, 0.0, 0.0])), np.zeros(3))
