@@ -301,7 +301,11 @@ def test_paper_workflow_reference_unloaded_then_tared_force(home):
     est = force["result"]
     assert est["tared"] is True and est["reference_run_id"] == ref["id"] and est["reliable"] is True
     assert est["force_n"] == pytest.approx([0.0, 0.0, -0.3], abs=0.02)
-    assert all(0 < s < 0.02 for s in est["force_std_n"])
+    # an honest band of the uncalibrated model: sideways a few mN; along the load the design
+    # spread's stiffness (the rods' diameter and modulus) leaves about 7 % of |f| (20.4 to
+    # 22.3 mN here), which the estimate's error (under 1 mN) is well inside
+    sd = est["force_std_n"]
+    assert 0 < sd[0] < 0.01 and 0 < sd[1] < 0.01 and 0.01 < sd[2] < 0.1 * 0.3, (sd, est["force_n"])
     assert force["timings"]["capture_s"] > 0 and force["timings"]["fit_s"] > 0
     s = home.get("/api/state").json()
     assert s["estimates"]["force"]["run_id"] == force["id"] and s["estimates"]["force_stale"] is False
