@@ -157,8 +157,7 @@ def _band(view_ref, pix: np.ndarray, use: np.ndarray, half_width: np.ndarray, ex
     # along whose end is farther than the band reaches (segments of 1 px, lines 11 px wide:
     # four fifths of a webcam's band was lost that way). The nearest segment is searched
     # among the label's neighbours along the rod, as many as the line's radius spans.
-    lengths = np.linalg.norm(np.diff(pix, axis=1), axis=-1)[seg_ok]
-    span = int(min(MAX_SEGMENT_SEARCH, math.ceil(0.5 * th_max / max(float(lengths.min()), 0.05)) + 1))
+    span = _segment_span(pix, seg_ok, 0.5 * th_max) + 1
     seg, t, dist = nearest_segments(xy, lab[ys, xs].astype(np.int64) - 1, pix, seg_ok, span)
     r, m = np.divmod(seg, M - 1)
     hw = (1 - t) * half_width[r, m] + t * half_width[r, m + 1]
@@ -184,11 +183,17 @@ def _loaded_feet(band: _Band, pix: np.ndarray, D: np.ndarray) -> tuple[np.ndarra
     displacement's component along the rod, and the displacement changes along the rod, so
     the reference's foot misplaces the warp by about the rod's image rotation times that
     component: an error that grows with the square of the load."""
-    lengths = np.linalg.norm(np.diff(pix, axis=1), axis=-1)[band.seg_ok]
     moved = float(np.max(np.abs(D))) if D.size else 0.0
-    span = int(min(MAX_SEGMENT_SEARCH, math.ceil(moved / max(float(lengths.min()), 0.05)) + 2))
-    seg, t, _ = nearest_segments(band.xy, band.seg, pix, band.seg_ok, span)
+    seg, t, _ = nearest_segments(band.xy, band.seg, pix, band.seg_ok, _segment_span(pix, band.seg_ok, moved) + 2)
     return seg, t
+
+
+def _segment_span(pix: np.ndarray, seg_ok: np.ndarray, reach_px: float) -> int:
+    """How many segments along a rod ``reach_px`` [px] can span at most (the shortest
+    selected segment's count), capped at :data:`MAX_SEGMENT_SEARCH`."""
+    lengths = np.linalg.norm(np.diff(pix, axis=1), axis=-1)[seg_ok]
+    shortest = max(float(lengths.min()), 0.05) if lengths.size else 1.0
+    return int(min(MAX_SEGMENT_SEARCH, math.ceil(reach_px / shortest)))
 
 
 def refine_force(

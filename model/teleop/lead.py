@@ -6,16 +6,16 @@ profile towards each goal. At a 1 Hz, 10 mm sinusoid's peak speed (63 mm/s) ever
 it is 0.63 mm of tracking error. The handle's velocity, fitted by least squares over its
 last samples on the master's own clock (:func:`handle_velocity`), carries the handle's
 position ahead by the lead (:func:`led`): the sample's age (up to 20 ms: a silent master is
-not dead-reckoned) plus the mapping's ``lead_s``, the servos' lag. A velocity feed-forward of the position command, as a predictor of a
-known delay is (Smith's, with the delay's model a pure lead); the force channel keeps its
-passivity controller.
+not dead-reckoned) plus the mapping's ``lead_s``, the servos' lag. A velocity feed-forward
+of the position command, as a predictor of a known delay is (Smith's, with the delay's
+model a pure lead); the force channel keeps its passivity controller.
 
 Bounded so that a fast or jerky hand cannot throw the target: the lead is at most
 :data:`MAX_LEAD_M` of the handle's motion, and a velocity needs at least
 :data:`MIN_VELOCITY_SAMPLES` samples within :data:`VELOCITY_WINDOW_S`, or spanning at most
 :data:`MAX_VELOCITY_SPAN_S` for a slower master (a master that resumes after a silence
-starts unled). The target still moves at most the mapping's
-``max_speed`` and every step of it is checked by the safety rule.
+starts unled). The target still moves at most the mapping's ``max_speed`` and every step
+of it is checked by the safety rule.
 """
 
 from __future__ import annotations
